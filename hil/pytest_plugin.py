@@ -105,15 +105,15 @@ def run_scenario(scenario, *, mode: str = "lockstep", n_steps: int | None = None
     import numpy as np
 
     from hil.scenario import load_scenario
-    from hil.sim.closed_loop import simulate
     from hil.sim.metrics import run_metrics
+    from hil.sim.scenario_run import simulate_scenario
 
     scen = load_scenario(scenario)
     m = _nan_metrics()
     if mode not in ("lockstep", "sim"):
         raise ValueError(f"mode must be 'lockstep' or 'sim', got {mode!r}")
     if mode == "sim" or not mcap:
-        sim = simulate([scen.run_spec()], config=scen.controller_config(), settle_s=scen.settle_s)
+        sim = simulate_scenario(scen)
         _, ey_sim, _ = sim.trace(0)
     if mode == "sim":
         rm = sim.metrics[0]

@@ -97,8 +97,7 @@ def test_the_file_has_one_service_per_rig_process_on_the_host_network(compose):
 @pytest.mark.parametrize("env", [{}, {"HIL_SCENARIO": "slc_cdob_pid_0p1.toml", "HIL_RUN": "slc"}],
                          ids=["defaults", "chosen"])
 def test_every_service_command_is_a_valid_hil_invocation_on_the_rigs_segments(compose, env):
-    from hil.rig import rig_setup
-    from hil.scenario import load_scenario
+    from hil.scenario import load_scenario, plan_run
 
     services = compose["services"]
     args = {name: parse(argv_of(svc, env)) for name, svc in services.items()}
@@ -117,7 +116,7 @@ def test_every_service_command_is_a_valid_hil_invocation_on_the_rigs_segments(co
     assert scenario_file.parent == ROOT / "rig" / "scenarios" and scenario_file.is_file()
     assert scenario_file.name == env.get("HIL_SCENARIO", "smoke.toml")
     sc = load_scenario(scenario_file)
-    assert rig_setup(sc).warnings == ()
+    assert plan_run(sc).warnings == ()
     run = f"/runs/{env.get('HIL_RUN', 'compose')}"
     assert str(args["logger"].out) == f"{run}/run.mcap"
     for n in ("gateway", "plant", "ecu"):
@@ -131,7 +130,7 @@ def test_the_start_service_plays_a_start_the_plant_and_the_ecu_accept(compose):
     # an ECU without a run id (as compose starts them): both go from READY to RUNNING.
     from hil.logs.readers import open_log
     from hil.rig import EcuNode, PlantNode
-    from hil.scenario import load_scenario
+    from hil.scenario import load_scenario, plan_run
 
     svc = compose["services"]["start"]
     log = host_path(svc, argv_of(svc)[2])
@@ -141,7 +140,7 @@ def test_the_start_service_plays_a_start_the_plant_and_the_ecu_accept(compose):
     by_segment = {f.segment: f.message for f in frames}
     assert set(by_segment) == {"ecu", "plant"} and len(frames) == 2
     sc = load_scenario(ROOT / "rig" / "scenarios" / "smoke.toml")
-    for node, segment in ((PlantNode.from_scenario(sc), "plant"), (EcuNode.from_scenario(sc), "ecu")):
+    for node, segment in ((PlantNode.from_plan(plan_run(sc)), "plant"), (EcuNode.from_plan(plan_run(sc)), "ecu")):
         assert not node.running
         node.on_frame(by_segment[segment], 0.0)
         assert node.running and node.stats.frames_rejected == 0, segment

@@ -11,16 +11,16 @@ from scipy import stats
 
 from hil.can.codec import E2EEncoder
 from hil.errors import ConfigError
-from hil.rig.config import (
+from hil.scenario import (
     DelaySpec,
     GatewayConfig,
     LossSpec,
     parse_delay_spec,
     parse_gateway_table,
     parse_loss_spec,
-    rig_setup,
+    plan_run,
 )
-from hil.rig.delay_models import GilbertElliottLoss, TraceFrameDelay, load_delay_trace
+from hil.delay_models import GilbertElliottLoss, TraceFrameDelay, load_delay_trace
 from hil.rig.gateway import Gateway, delay_summary
 from hil.scenario import parse_scenario
 
@@ -374,12 +374,11 @@ def test_rig_setup_reads_the_scenario_tables_with_the_file_in_messages(tmp_path)
          "gateway": {"fwd": {"kind": "trace", "file": "d.csv"}}},
         source=str(tmp_path / "s.toml"),
     )
-    setup = rig_setup(sc)
+    setup = plan_run(sc)
     assert setup.gateway.fwd.kind == "trace" and setup.gateway.fwd.bounds_s == (0.01, 0.01)
-    bad = parse_scenario({"name": "x", "path": {"maneuver": "single_lane_change"}, "gateway": {"fwd": {"kind": "x"}}},
-                         source="s.toml")
     with pytest.raises(ConfigError, match=r"^s.toml: \[gateway\].fwd.kind"):
-        rig_setup(bad)
+        parse_scenario({"name": "x", "path": {"maneuver": "single_lane_change"}, "gateway": {"fwd": {"kind": "x"}}},
+                       source="s.toml")
 
 
 def test_parse_loss_spec_kinds():

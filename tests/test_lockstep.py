@@ -5,11 +5,12 @@ import pytest
 
 from hil.can.codec import E2EEncoder, decode_payload, load_dbc
 from hil.errors import SimulationError
-from hil.rig.config import DelaySpec, GatewayConfig, LossSpec
+from hil.scenario import DelaySpec, GatewayConfig, LossSpec
 from hil.rig.gateway import Gateway
 from hil.rig.lockstep import LockstepGateway, dbc_quantizer, quantization_bound_m, run_lockstep
 from hil.scenario import parse_scenario
 from hil.sim.closed_loop import simulate
+from hil.sim.scenario_run import run_spec
 
 DT = 1e-3
 SHORT_PATH = {"name": "short_lane_change", "waypoints": [[0, 0], [8, 0], [22, 1.5], [32, 1.5]]}
@@ -33,7 +34,7 @@ def offline(sc, path, *, quantized, db):
     if quantized:
         kw = dict(measurement_quantizer=dbc_quantizer("TRACKING_STATE", "E_Y", db=db),
                   command_quantizer=dbc_quantizer("STEERING_CMD", "DELTA_F", db=db))
-    return simulate([sc.run_spec(path)], config=sc.controller_config(), settle_s=sc.settle_s, **kw)
+    return simulate([run_spec(sc, path)], config=sc.controller_config(), settle_s=sc.settle_s, **kw)
 
 
 # -- the quantizer is cantools' ----------------------------------------------------------------------

@@ -6,6 +6,7 @@ the derivation is next to the assertion.
 """
 
 import math
+import re
 import tomllib
 
 import numpy as np
@@ -415,7 +416,7 @@ def test_specs_build_the_same_paths_as_the_api():
         ({}, "exactly one of"),
         ({"maneuver": "single_lane_change", "waypoints": [[0, 0], [1, 0]]}, "exactly one of"),
         ({"maneuver": "u_turn"}, "valid names: single_lane_change, double_lane_change, elastic_band"),
-        ({"maneuver": "single_lane_change", "lane_width": 3}, "no key 'lane_width'"),
+        ({"maneuver": "single_lane_change", "lane_width": 3}, "unknown key(s) lane_width"),
         ({"maneuver": "single_lane_change", "lane_offset_m": "3.5"}, "must be a number"),
         ({"maneuver": "single_lane_change", "lane_offset_m": -1}, "positive"),
         ({"maneuver": "single_lane_change", "blend_m": 30}, "blend_m below half"),
@@ -426,11 +427,11 @@ def test_specs_build_the_same_paths_as_the_api():
         ({"waypoints": [[0, 0], [10, 0], [0, 0]]}, "reverses"),
         ({"waypoints": [[0, 0], [10]]}, "pairs"),
         ({"waypoints": [[0, 0], [10, True]]}, "must be a number"),
-        ({"waypoints": [[0, 0], [10, 0]], "smoothing": 3}, "no key 'smoothing'"),
+        ({"waypoints": [[0, 0], [10, 0]], "smoothing": 3}, "unknown key(s) smoothing"),
         ({"waypoints": [[0, 0], [10, 0]], "dense_step_m": 0}, "positive"),
         ({"elastic_band": {"obstacles": [{"x_m": 35, "y_m": 0}]}}, "missing radius_m"),
         ({"elastic_band": {"obstacles": [{"x_m": 35, "y_m": 0, "radius_m": -1}]}}, "radius_m must be positive"),
-        ({"elastic_band": {"obstacles": [{"x_m": 35, "y_m": 0, "radius_m": 1, "z_m": 0}]}}, "no key 'z_m'"),
+        ({"elastic_band": {"obstacles": [{"x_m": 35, "y_m": 0, "radius_m": 1, "z_m": 0}]}}, "unknown key(s) z_m"),
         ({"elastic_band": {"obstacles": [{"x_m": 135, "y_m": 0, "radius_m": 1}]}}, "not on the 0-100"),
         ({"elastic_band": {"obstacles": []}}, "non-empty list"),
         ({"elastic_band": {"length_m": True}}, "must be a number"),
@@ -443,7 +444,7 @@ def test_specs_build_the_same_paths_as_the_api():
     ],
 )
 def test_bad_specs_raise_path_error(spec, message):
-    with pytest.raises(PathError, match=message.replace("(", r"\(")):
+    with pytest.raises(PathError, match=re.escape(message)):
         path_from_spec(spec)
 
 

@@ -12,7 +12,7 @@ from hil.control.factory import ControllerConfig, make_controller
 from hil.errors import ConfigError, SimulationError
 from hil.model import PathTrackingModel
 from hil.paths import get_path
-from hil.rig.config import EcuConfig, PlantConfig, parse_ecu_table, parse_plant_table, parse_rig_table, rig_setup
+from hil.scenario import EcuConfig, PlantConfig, parse_ecu_table, parse_plant_table, parse_rig_table, plan_run
 from hil.rig.ecu import EcuNode
 from hil.rig.plant import PlantNode
 from hil.scenario import parse_scenario
@@ -394,7 +394,8 @@ def test_ecu_runs_on_zero_error_until_the_first_input_within_the_startup_timeout
         frames = ecu.step(k, k * DT)
         if k <= 100:
             assert ecu.state == NodeState.RUNNING
-            assert ecu.command_rad == float(ref.update(0.0, path.curvature_at(V * k * DT)))
+            # the curvature at the ECU's station s = V (k dt), computed in that order as the ECU does
+            assert ecu.command_rad == float(ref.update(0.0, path.curvature_at(V * (k * DT))))
     assert ecu.stats.failsafe_step == 101
     assert by_name(db, frames, "STEERING_CMD")[0]["MODE"] == ControllerMode.FAILSAFE
 
@@ -434,8 +435,8 @@ def test_from_scenario_reads_the_tables(db):
     sc = parse_scenario({"name": "s", "path": {"maneuver": "single_lane_change"}, "controller": {"name": "smith"},
                          "delay": {"fwd_s": 0.05, "back_s": 0.02}, "plant": {"command_timeout_s": 0.05},
                          "ecu": {"input_timeout_s": 0.04, "startup_timeout_s": 0.5}})
-    plant = PlantNode.from_scenario(sc, db=db)
-    ecu = EcuNode.from_scenario(sc, db=db)
+    plant = PlantNode.from_plan(plan_run(sc), db=db)
+    ecu = EcuNode.from_plan(plan_run(sc), db=db)
     assert plant.config.command_timeout_s == 0.05
     assert plant.n_steps == math.ceil(round((plant.path.length_m / 10 + 3) / DT, 6))
     assert ecu.config.input_timeout_s == 0.04 and ecu.controller.delay_steps == 70
@@ -474,7 +475,7 @@ def test_config_dataclasses_validate_too():
 def test_rig_setup_warns_about_a_timeout_below_the_jitter_spread():
     sc = parse_scenario({"name": "s", "path": {"maneuver": "single_lane_change"},
                          "gateway": {"fwd": {"kind": "uniform", "min_s": 0.0, "max_s": 0.05}}})
-    setup = rig_setup(sc)
+    setup = plan_run(sc)
     assert any("[plant].command_timeout_s" in w for w in setup.warnings)
     assert not any("[ecu]" in w for w in setup.warnings)
-    assert rig_setup(parse_scenario({"name": "s", "path": {"maneuver": "single_lane_change"}})).warnings == ()
+    assert plan_run(parse_scenario({"name": "s", "path": {"maneuver": "single_lane_change"}})).warnings == ()

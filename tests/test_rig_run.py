@@ -29,14 +29,14 @@ import pytest
 from hil.can.codec import E2EEncoder, load_dbc
 from hil.errors import RigProcessError, SimulationError
 from hil.logs.analysis import unwrap_step
-from hil.rig import EcuNode, Gateway, LockstepGateway, PlantNode, rig_setup
+from hil.rig import EcuNode, Gateway, LockstepGateway, PlantNode
 from hil.rig.lockstep import dbc_quantizer, quantization_bound_m
-from hil.rig.plant import run_steps
 from hil.rig.process_lockstep import run_gateway_lockstep, run_node_lockstep
 from hil.rig.process import ECU_PHASE, RealtimeOptions, aligned_start_s, \
     run_node_realtime
-from hil.scenario import load_scenario
+from hil.scenario import GatewayConfig, load_scenario, plan_run, run_steps
 from hil.sim.closed_loop import simulate
+from hil.sim.scenario_run import run_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = sorted((ROOT / "rig" / "scenarios").glob("*.toml"))
@@ -59,7 +59,7 @@ def q_ey() -> float:
 @pytest.mark.parametrize("file", SCENARIOS, ids=lambda p: p.name)
 def test_every_rig_scenario_file_validates_without_timing_warnings(file):
     sc = load_scenario(file)
-    setup = rig_setup(sc)
+    setup = plan_run(sc)
     assert sc.name == file.stem
     assert setup.warnings == ()
     assert setup.rig.clock in ("realtime", "lockstep")
@@ -112,9 +112,9 @@ def _lockstep_threads(sc, n_steps, *, with_ecu=True, stall_s=5.0):
     tag = uuid.uuid4().hex
     ch_ecu, ch_plant = f"ecu-{tag}", f"plant-{tag}"
     path = sc.build_path()
-    setup = rig_setup(sc)
-    plant = PlantNode.from_scenario(sc, path=path)
-    ecu = EcuNode.from_scenario(sc, path=path)
+    setup = plan_run(sc)
+    plant = PlantNode.from_plan(plan_run(sc, path=path))
+    ecu = EcuNode.from_plan(plan_run(sc, path=path))
     bridge = LockstepGateway(Gateway(setup.gateway, step_s=sc.dt_s))
     buses = {k: _virtual(ch) for k, ch in (("gw_ecu", ch_ecu), ("gw_plant", ch_plant), ("plant", ch_plant),
                                            ("ecu", ch_ecu), ("ctl_ecu", ch_ecu), ("ctl_plant", ch_plant),
@@ -169,7 +169,7 @@ def test_the_lockstep_shells_over_a_bus_equal_the_quantized_offline_simulation()
     # quantized simulation's e_y quantized once more by the plant's encoder: equal to 1e-9 (float
     # noise of a few ulp is all that could differ; it is in fact 0).
     sc = load_scenario(SMOKE)
-    sc = replace(sc, delay_fwd_s=0.005, delay_back_s=0.003)  # both delay lines and RIG_SYNC ordering
+    sc = replace(sc, gateway=GatewayConfig.constant(0.005, 0.003))  # both delay lines and RIG_SYNC ordering
     n = 400
     results, errors, logged, plant = _lockstep_threads(sc, n)
     assert not errors, errors
@@ -181,7 +181,7 @@ def test_the_lockstep_shells_over_a_bus_equal_the_quantized_offline_simulation()
     steps = np.array([f["STEP"] for f in frames])
     e_y = np.array([f["E_Y"] for f in frames])
     assert steps.tolist() == list(range(n))
-    sim = quantized_sim(sc, [sc.run_spec()])
+    sim = quantized_sim(sc, [run_spec(sc)])
     np.testing.assert_allclose(e_y, dbc_quantizer("TRACKING_STATE", "E_Y")(sim.e_y_m[0, :n]), rtol=0, atol=1e-9)
     st = results["plant"]["stats"]
     assert st.failsafe_events == 0 and st.sync_mismatches == 0 and st.frames_rejected == 0
@@ -203,7 +203,7 @@ def test_the_realtime_node_loop_runs_on_its_clock_until_stop():
     sc = load_scenario(SMOKE)
     tag = uuid.uuid4().hex
     bus, peer = _virtual(f"p-{tag}"), _virtual(f"p-{tag}")
-    plant = PlantNode.from_scenario(sc)
+    plant = PlantNode.from_plan(plan_run(sc))
     stop = threading.Event()
     out = {}
     th = threading.Thread(target=lambda: out.update(run_node_realtime(
@@ -437,8 +437,8 @@ def test_a_realtime_runs_max_ey_is_within_the_delay_derived_tolerance_of_the_off
     age = s["command_age_s"]
     delta = max(0.0, age["max"] - age["nominal"]) + dt
     j = np.unique(np.concatenate(([-1], np.round(np.linspace(0, delta / dt, 16))))).astype(int)
-    specs = [replace(sc.run_spec(), delay_fwd_s=max(0.0, sc.delay_fwd_s + k * dt)) for k in j]
-    specs += [replace(sc.run_spec(), delay_back_s=max(0.0, sc.delay_back_s + k * dt)) for k in j]
+    specs = [replace(run_spec(sc), delay_fwd_s=max(0.0, sc.delay_fwd_s + k * dt)) for k in j]
+    specs += [replace(run_spec(sc), delay_back_s=max(0.0, sc.delay_back_s + k * dt)) for k in j]
     res = quantized_sim(sc, specs)
     n = s["n_steps"]
     env = np.array([np.max(np.abs(res.e_y_m[i, :n])) for i in range(len(specs))])
@@ -464,12 +464,12 @@ def test_a_lockstep_run_equals_the_offline_simulation(tmp_path):
     assert steps.tolist() == list(range(n))  # every step exactly once: the run stops after n steps
     # With the DBC quantizers the simulator does the rig's arithmetic (docs/rig.md); the log holds the
     # plant's e_y encoded once more: equal up to float noise (1e-9; in fact 0).
-    q = quantized_sim(sc, [sc.run_spec()])
+    q = quantized_sim(sc, [run_spec(sc)])
     np.testing.assert_allclose(e_y, dbc_quantizer("TRACKING_STATE", "E_Y")(q.e_y_m[0, :n]), rtol=0, atol=1e-9)
     # Against the unquantized simulation: the loop's response to the quantization errors, bounded by
     # quantization_bound_m (the steering limits are inactive here, which it checks), plus the final
     # encoding of E_Y (half a step).
-    plain = simulate([sc.run_spec()], config=sc.controller_config(), settle_s=sc.settle_s)
+    plain = simulate([run_spec(sc)], config=sc.controller_config(), settle_s=sc.settle_s)
     bound = quantization_bound_m(sc) + q_ey() / 2
     assert np.max(np.abs(e_y - plain.e_y_m[0, :n])) <= bound
     assert s["offline"]["ey_diff_quantized_max_m"] <= 1e-9
@@ -488,7 +488,7 @@ def test_killing_the_ecu_latches_the_plant_failsafe_within_n_periods_and_fails_t
     assert re.match(r"hil run: ecu exited with status -9 at t=\d+\.\d s; plant entered fail-safe INPUT_TIMEOUT", msg)
     assert s["status"] == "crashed"
     sc = load_scenario(SMOKE)
-    setup = rig_setup(sc)
+    setup = plan_run(sc)
     N = round(setup.plant.command_timeout_s / sc.dt_s)
     with read_run(run_dir / "run.mcap") as log:
         assert log.complete and log.run_summary is not None  # the logger finished a valid file

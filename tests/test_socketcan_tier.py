@@ -56,9 +56,11 @@ import pytest
 from hil.can.bus import open_bus
 from hil.can.codec import E2EEncoder, load_dbc
 from hil.can.enums import FailsafeReason, NodeState
-from hil.rig import EcuNode, PlantNode, rig_setup
+from hil.rig import EcuNode, PlantNode
 from hil.rig.lockstep import dbc_quantizer
 from hil.scenario import load_scenario
+from hil.scenario import plan_run
+from hil.sim.scenario_run import run_spec
 
 pytestmark = pytest.mark.socketcan
 
@@ -349,10 +351,10 @@ def test_node_objects_exchange_frames_over_socketcan_with_kernel_receive_stamps_
 
     hold_s, n_steps = 0.5, 20
     sc = load_scenario(scenarios["lockstep"])
-    setup = rig_setup(sc)
+    setup = plan_run(sc)
     path = sc.build_path()
-    plant = PlantNode.from_scenario(sc, path=path, config=setup.plant, db=db)
-    ecu = EcuNode.from_scenario(sc, path=path, config=setup.ecu, db=db)
+    plant = PlantNode.from_plan(setup, db=db)
+    ecu = EcuNode.from_plan(setup, db=db)
     id_aux = db.get_message_by_name("TRACKING_AUX").frame_id
     id_cmd = db.get_message_by_name("STEERING_CMD").frame_id
     log_bus = _socketcan("vcan1", rcvbuf=1 << 22)
@@ -407,8 +409,8 @@ def test_cansend_bad_crc_and_stale_counter_are_rejected_and_counted_by_the_plant
     # corrupt frames in a row latch the fail-safe BAD_CRC; the heartbeat reports the rejects. The
     # corrupt frame is packed by cantools from the valid frame's raw signals with CRC8 ^ 0xFF.
     sc = load_scenario(scenarios["lockstep"])
-    setup = rig_setup(sc)
-    plant = PlantNode.from_scenario(sc, path=sc.build_path(), config=setup.plant, db=db)
+    setup = plan_run(sc)
+    plant = PlantNode.from_plan(setup, db=db)
     cmd = db.get_message_by_name("STEERING_CMD")
     enc = E2EEncoder(db, clip=True)
 
@@ -493,7 +495,7 @@ def test_lockstep_over_socketcan_gives_the_offline_and_the_embedded_bus_e_y_trac
     steps, e_y = tracking_trace(lockstep_run["mcap"])
     assert steps == list(range(n))
     q_ey = dbc_quantizer("TRACKING_STATE", "E_Y", db=db)
-    sim = simulate([sc.run_spec()], config=sc.controller_config(), settle_s=sc.settle_s,
+    sim = simulate([run_spec(sc)], config=sc.controller_config(), settle_s=sc.settle_s,
                    measurement_quantizer=q_ey, command_quantizer=dbc_quantizer("STEERING_CMD", "DELTA_F", db=db))
     offline = q_ey(sim.e_y_m[0, :n])
     assert np.array_equal(np.array(e_y), offline), \
@@ -543,7 +545,7 @@ def test_canplayer_replay_of_exported_segments_drives_a_plant_and_an_ecu_to_the_
 
     assert lockstep_run["code"] == 0
     sc = load_scenario(scenarios["lockstep"])
-    setup = rig_setup(sc)
+    setup = plan_run(sc)
     n = round(setup.rig.duration_s / sc.dt_s)
     logs = {}
     for segment, own in (("ecu", "ECU"), ("plant", "PLANT")):
@@ -557,8 +559,8 @@ def test_canplayer_replay_of_exported_segments_drives_a_plant_and_an_ecu_to_the_
     merged.write_text("\n".join(lines) + "\n")
 
     path = sc.build_path()
-    nodes = {"plant": PlantNode.from_scenario(sc, path=path, config=setup.plant, db=db),
-             "ecu": EcuNode.from_scenario(sc, path=path, config=setup.ecu, db=db)}
+    nodes = {"plant": PlantNode.from_plan(setup, db=db),
+             "ecu": EcuNode.from_plan(setup, db=db)}
     capture = work / "replay.candump.log"
     results, errors = {}, {}
     stop = threading.Event()

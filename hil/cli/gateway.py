@@ -37,10 +37,11 @@ def run(args: argparse.Namespace) -> int:
 
     process.die_with_parent()
     stop = process.install_stop_handlers()
-    scenario, setup, clock, n_steps = load(args)
+    plan = load(args)
+    clock, n_steps = plan.clock, plan.n_steps
     options = realtime_options(args)
     lockstep = clock == "lockstep"
-    gateway = Gateway(setup.gateway, step_s=scenario.dt_s if lockstep else None)
+    gateway = Gateway(plan.gateway, step_s=plan.dt_s if lockstep else None)
     ecu_bus = open_bus(args.bus)
     result = {"node": "gateway", "exit_reason": "error"}
     try:
@@ -55,13 +56,13 @@ def run(args: argparse.Namespace) -> int:
 
         if lockstep:
             result = process_lockstep.run_gateway_lockstep(LockstepGateway(gateway), ecu_bus, plant_bus, n_steps=n_steps,
-                                                  stall_timeout_s=setup.rig.stall_timeout_s, stop=stop,
+                                                  stall_timeout_s=plan.rig.stall_timeout_s, stop=stop,
                                                   on_ready=ready)
             if result.get("exit_reason") == "done":
                 process.announce_done(node="gateway", steps=result.get("steps"))
         else:
             result = process.run_gateway_realtime(gateway, ecu_bus, plant_bus, options=options, stop=stop,
-                                                  tick_s=scenario.dt_s, timing_to=args.timing_to, on_ready=ready)
+                                                  tick_s=plan.dt_s, timing_to=args.timing_to, on_ready=ready)
     except BaseException as exc:
         result.update(error=str(exc) or type(exc).__name__, gateway=gateway.stats.summary(),
                       frames_lost=gateway.stats.frames_lost)

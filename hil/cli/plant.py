@@ -74,20 +74,10 @@ def realtime_options(args: argparse.Namespace):
 
 
 def load(args: argparse.Namespace):
-    """``(scenario, setup, clock, n_steps)`` from the scenario file and the options."""
-    from hil.rig.config import rig_setup
-    from hil.rig.plant import run_steps
-    from hil.scenario import load_scenario
+    """The :class:`hil.scenario.RunPlan` of the scenario file and the options (clock, duration)."""
+    from hil.scenario import load_scenario, plan_run
 
-    scenario = load_scenario(args.scenario)
-    setup = rig_setup(scenario)
-    clock = args.clock or setup.rig.clock
-    if args.duration is not None and not args.duration > 0:
-        raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
-    duration = args.duration if args.duration is not None else setup.rig.duration_s
-    if duration is None:
-        duration = scenario.build_path().length_m / scenario.speed_mps + scenario.settle_s
-    return scenario, setup, clock, run_steps(duration, scenario.dt_s)
+    return plan_run(load_scenario(args.scenario), clock=args.clock, duration_s=args.duration)
 
 
 def run_node(args: argparse.Namespace, name: str) -> int:
@@ -97,24 +87,24 @@ def run_node(args: argparse.Namespace, name: str) -> int:
 
     process.die_with_parent()
     stop = process.install_stop_handlers()
-    scenario, setup, clock, n_steps = load(args)
+    plan = load(args)
+    clock, n_steps = plan.clock, plan.n_steps
     options = realtime_options(args)
-    path = scenario.build_path()
     if name == "plant":
         from hil.rig.plant import PlantNode
 
-        node = PlantNode.from_scenario(scenario, path=path, config=setup.plant, run_id=args.run_id)
+        node = PlantNode.from_plan(plan, run_id=args.run_id)
     else:
         from hil.rig.ecu import EcuNode
 
-        node = EcuNode.from_scenario(scenario, path=path, config=setup.ecu, run_id=args.run_id)
+        node = EcuNode.from_plan(plan, run_id=args.run_id)
     bus = open_bus(args.bus)
     result = {"node": name, "exit_reason": "error"}
     try:
         ready = lambda: process.announce_ready(node=name, pid=os.getpid(), clock=clock, bus=args.bus)  # noqa: E731
         if clock == "lockstep":
             result = process_lockstep.run_node_lockstep(node, bus, name=name, n_steps=n_steps,
-                                               stall_timeout_s=setup.rig.stall_timeout_s, stop=stop, on_ready=ready)
+                                               stall_timeout_s=plan.rig.stall_timeout_s, stop=stop, on_ready=ready)
         else:
             result = process.run_node_realtime(node, bus, name=name, options=options, stop=stop, n_steps=n_steps,
                                                timing_to=args.timing_to, on_ready=ready)

@@ -15,12 +15,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from hil.control.registry import CONTROLLER_NAMES
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("resim", help="re-simulate a run's controller on its recorded inputs and diff the commands",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("log", type=Path, help="the run's run.mcap (or a log of the ECU segment)")
-    p.add_argument("--controller", default=None, help="controller name (default: the scenario's): cdob_pid, pid, cdob, smith")
+    p.add_argument("--controller", default=None, metavar="NAME",
+                   help=f"controller (default: the scenario's): {', '.join(CONTROLLER_NAMES)}")
     p.add_argument("--gain", default=None, metavar="kp=..,ki=..,kd=..", help="PID gains replacing the schedule's")
     p.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: the one attached to the MCAP)")
     p.add_argument("--segment", default="ecu", help="the ECU's segment (default ecu)")

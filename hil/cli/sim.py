@@ -60,15 +60,14 @@ def _run_paper(args: argparse.Namespace) -> int:
 
 def _run_scenario(args: argparse.Namespace) -> int:
     from hil.scenario import load_scenario
-    from hil.sim.closed_loop import simulate
     from hil.sim.paper import summary_table, write_results_csv
+    from hil.sim.scenario_run import run_spec, simulate_scenario
 
     scenario = load_scenario(args.scenario)
     out = args.out or FsPath("out/sim") / scenario.name
     out.mkdir(parents=True, exist_ok=True)
-    spec = scenario.run_spec()
-    result = simulate([spec], config=scenario.controller_config(), settle_s=scenario.settle_s,
-                      progress=Progress(f"simulating {scenario.name}"))
+    spec = run_spec(scenario)
+    result = simulate_scenario(scenario, path=spec.path, progress=Progress(f"simulating {scenario.name}"))
     m = result.metrics[0]
     row = {"path": spec.path.name, "controller": spec.controller,
            "delay_s": scenario.delay_fwd_s + scenario.delay_back_s, **m.as_dict()}

@@ -8,33 +8,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hil.control.base import LateralController
-from hil.control.cdob import StandardCdob
 from hil.control.limits import SteeringLimits
-from hil.control.modified_cdob import ModifiedCdob
 from hil.control.pid import PidController
 from hil.control.q_filter import TABLE2, ButterworthSpec, QFilter
-from hil.control.smith import SmithPredictor
+from hil.control.registry import CONTROLLER_LABELS, CONTROLLER_NAMES, check_controller_name, controller_info
 from hil.errors import ConfigError
 from hil.model import TABLE1, PathTrackingModel, VehicleParams
 
-__all__ = ["CONTROLLER_NAMES", "CONTROLLER_LABELS", "ControllerConfig", "make_controller"]
-
-#: Controller names accepted in scenario files and on the command line.
-CONTROLLER_NAMES: tuple[str, ...] = ("cdob_pid", "pid", "cdob", "smith")
-
-#: Human-readable labels for plots and reports.
-CONTROLLER_LABELS = {
-    "cdob_pid": "modified CDOB + PID",
-    "pid": "PID only",
-    "cdob": "standard CDOB + PID",
-    "smith": "Smith predictor + PID (delay known)",
-}
-
-
-def check_controller_name(name: str) -> str:
-    if name not in CONTROLLER_NAMES:
-        raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLER_NAMES)}")
-    return name
+__all__ = ["CONTROLLER_NAMES", "CONTROLLER_LABELS", "ControllerConfig", "make_controller", "check_controller_name"]
 
 
 @dataclass(frozen=True)
@@ -90,17 +71,17 @@ def make_controller(
     Parameters
     ----------
     name
-        One of :data:`CONTROLLER_NAMES`.
+        One of :data:`hil.control.registry.CONTROLLER_NAMES`.
     speed_mps
         Vehicle speed (m/s) for the gain schedule and the nominal model.
     config
         Shared controller configuration.
     known_delay_steps
-        Round-trip delay the Smith predictor is told (steps); ignored by the others.
+        Round-trip delay a predictor is told (steps; :attr:`ControllerInfo.uses_delay`); ignored by the others.
     batch_shape
         ``()`` for one run (the ECU), ``(B,)`` for a batch (the simulator).
     """
-    check_controller_name(name)
+    info = controller_info(name)
     gains = config.schedule().gains_at(speed_mps)
     pid = PidController(
         kp=gains.kp,
@@ -111,11 +92,6 @@ def make_controller(
         derivative_filter_rad_s=config.derivative_filter_rad_s,
         batch_shape=batch_shape,
     )
-    if name == "pid":
-        return pid
-    model = PathTrackingModel.at_speed(speed_mps, config.params).discretize(config.dt_s)
-    if name == "smith":
-        return SmithPredictor(feedback=pid, model=model, delay_steps=known_delay_steps)
-    q = QFilter(config.dt_s, config.q_spec, batch_shape=batch_shape)
-    cls = ModifiedCdob if name == "cdob_pid" else StandardCdob
-    return cls(feedback=pid, model=model, q_filter=q)
+    model = PathTrackingModel.at_speed(speed_mps, config.params).discretize(config.dt_s) if info.needs_model else None
+    q = QFilter(config.dt_s, config.q_spec, batch_shape=batch_shape) if info.needs_q else None
+    return info.build(pid, model, q, known_delay_steps)

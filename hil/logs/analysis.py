@@ -259,17 +259,17 @@ def _scenario(text: str | None):
 
 
 def _simulate(scenario, steps: np.ndarray, e_y: np.ndarray) -> tuple[SimComparison | None, str]:
+    from dataclasses import replace
+
     from hil.errors import HilError
-    from hil.rig.config import rig_setup
+    from hil.scenario import plan_run
     from hil.sim.closed_loop import simulate
+    from hil.sim.scenario_run import run_spec
 
     try:
-        setup = rig_setup(scenario)
-        dt = scenario.dt_s
-        delays = {d: round(sum(setup.gateway.delay(d).bounds_s) / 2.0 / dt) * dt for d in ("fwd", "back")}
-        from dataclasses import replace
-
-        spec = replace(scenario.run_spec(), delay_fwd_s=delays["fwd"], delay_back_s=delays["back"])
+        plan = plan_run(scenario)
+        delays = {d: plan.delay_steps(d) * plan.dt_s for d in ("fwd", "back")}
+        spec = replace(run_spec(plan), delay_fwd_s=delays["fwd"], delay_back_s=delays["back"])
         res = simulate([spec], config=scenario.controller_config(), settle_s=scenario.settle_s)
     except HilError as exc:
         return None, f"offline simulation not possible: {str(exc).splitlines()[0][:160]}"

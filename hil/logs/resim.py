@@ -215,8 +215,8 @@ def resimulate(log, *, controller: str | None = None, gains: dict | None = None,
     from hil.logs.decode import Decoder, dbc_for
     from hil.logs.jitter import _match_one
     from hil.logs.readers import open_log
-    from hil.rig.config import rig_setup
     from hil.rig.ecu import EcuNode
+    from hil.scenario import plan_run
     from hil.rig.lockstep import dbc_quantizer
 
     with open_log(log, format=format, channel_map=channel_map) as reader:
@@ -241,12 +241,12 @@ def resimulate(log, *, controller: str | None = None, gains: dict | None = None,
         use.update(gains)
         config = replace(config, gains=GainSchedule(speeds_mps=(V,), kp=(use["kp"],), ki=(use["ki"],),
                                                     kd=(use["kd"],)))
+    plan = plan_run(scenario)
     if known_delay_steps is None:
-        gw = rig_setup(scenario).gateway
-        known_delay_steps = sum(round(sum(gw.delay(d).bounds_s) / 2.0 / dt) for d in ("fwd", "back"))
+        known_delay_steps = plan.round_trip_delay_steps
     ctrl = make_controller(name, speed_mps=V, config=config, known_delay_steps=int(known_delay_steps),
                            batch_shape=())
-    ecu = EcuNode.from_scenario(scenario, known_delay_steps=int(known_delay_steps), db=db)  # its curvature table
+    ecu = EcuNode.from_plan(plan, known_delay_steps=int(known_delay_steps), db=db)  # its curvature table
 
     cmd = dec.messages["STEERING_CMD"]
     c_rows = cmd.rows

@@ -95,7 +95,7 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
         MCAP to write.
     n_steps, duration_s : optional
         Run length (default the scenario's: path / speed + settle).
-    gateway : hil.rig.config.GatewayConfig, optional
+    gateway : hil.scenario.GatewayConfig, optional
         Delay/loss per direction (default: the scenario's ``[gateway]``/``[delay]``).
     seed : int
         Seeds the wake latencies (the gateway has its own seed).
@@ -118,25 +118,25 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
     from hil.logs.hostprobe import HOST_PROBE_METADATA
     from hil.mcaplog.timing import TimingBatch
     from hil.mcaplog.writer import RunLogWriter
-    from hil.rig.config import rig_setup
+    from dataclasses import replace
+
     from hil.rig.ecu import EcuNode
     from hil.rig.gateway import Gateway
-    from hil.rig.plant import PlantNode, run_steps
-    from hil.scenario import load_scenario
+    from hil.rig.plant import PlantNode
+    from hil.scenario import load_scenario, plan_run
 
     scenario = load_scenario(scenario_file)
+    if gateway is not None:
+        scenario = replace(scenario, gateway=gateway)
+    plan = plan_run(scenario, duration_s=duration_s)
     db = load_dbc()
-    setup = rig_setup(scenario)
-    gw_cfg = gateway or setup.gateway
-    path = scenario.build_path()
-    dt = scenario.dt_s
+    dt = plan.dt_s
     dt_ns = round(dt * 1e9)
-    plant = PlantNode.from_scenario(scenario, path=path, config=setup.plant, db=db)
-    known = sum(round(sum(gw_cfg.delay(d).bounds_s) / 2.0 / dt) for d in ("fwd", "back"))
-    ecu = EcuNode.from_scenario(scenario, path=path, config=setup.ecu, known_delay_steps=known, db=db)
-    gw = Gateway(gw_cfg, step_s=None, db=db)
+    plant = PlantNode.from_plan(plan, db=db)
+    ecu = EcuNode.from_plan(plan, db=db)
+    gw = Gateway(plan.gateway, step_s=None, db=db)
     if n_steps is None:
-        n_steps = run_steps(duration_s, dt) if duration_s is not None else plant.n_steps
+        n_steps = plan.n_steps
     if n_steps < 1:
         raise ConfigError(f"a synthetic run needs at least one step, got {n_steps}")
     rng = np.random.default_rng(seed)
@@ -237,7 +237,7 @@ def lockstep_run_mcap(scenario_file: str | os.PathLike, out: str | os.PathLike, 
         Run length (default the scenario's).
     t0_s : float
         Log time of step 0 [s].
-    gateway : hil.rig.config.GatewayConfig, optional
+    gateway : hil.scenario.GatewayConfig, optional
         Override the scenario's gateway table.
     controller_config : unused
         Reserved.

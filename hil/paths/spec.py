@@ -25,7 +25,6 @@ geometry raises :class:`hil.errors.PathError` naming the key.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 from hil.errors import PathError
@@ -33,6 +32,7 @@ from hil.paths.elastic_band import Obstacle, elastic_band_path
 from hil.paths.maneuvers import MANEUVERS, PATH_NAMES, get_path, maneuver_parameters
 from hil.paths.path import Path
 from hil.paths.pipeline import build_path
+from hil.toml_table import Table
 
 __all__ = ["path_from_spec", "FIT_KEYS"]
 
@@ -42,25 +42,14 @@ _FORMS = ("maneuver", "waypoints", "elastic_band")
 _OBSTACLE_KEYS = ("x_m", "y_m", "radius_m")
 
 
-def _number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise PathError(f"{where} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise PathError(f"{where} must be finite, got {value!r}")
-    return float(value)
-
-
 def _numbers(table: dict, keys: tuple[str, ...], where: str) -> dict[str, float | int]:
+    """The keys of ``table`` (each one of ``keys``): numbers, ``max_iterations`` an integer."""
+    t = Table(table, where, error=PathError)
     out: dict[str, float | int] = {}
-    for key, value in table.items():
-        if key not in keys:
-            raise PathError(f"{where} has no key {key!r}; allowed: {', '.join(keys)}")
-        if key == "max_iterations":
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise PathError(f"{where}.max_iterations must be an integer, got {value!r}")
-            out[key] = value
-        else:
-            out[key] = _number(value, f"{where}.{key}")
+    for key in keys:
+        if t.has(key):
+            out[key] = t.integer(key) if key == "max_iterations" else t.number(key)
+    t.done()
     return out
 
 
@@ -132,7 +121,6 @@ def path_from_spec(spec: dict) -> Path:
     if not isinstance(waypoints, list) or not all(isinstance(p, list) and len(p) == 2 for p in waypoints):
         raise PathError(f"path.waypoints must be a list of [x_m, y_m] pairs, got {waypoints!r}")
     for i, p in enumerate(waypoints):
-        for j, v in enumerate(p):
-            _number(v, f"path.waypoints[{i}][{j}]")
+        _numbers({"x_m": p[0], "y_m": p[1]}, ("x_m", "y_m"), f"path.waypoints[{i}]")
     fit_kw = _numbers(spec, FIT_KEYS, "path")
     return build_path(waypoints, name=name or "waypoints", **fit_kw)

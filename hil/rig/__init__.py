@@ -1,21 +1,20 @@
 """The rig's node library: plant, ECU and delay gateway as pure, time-injected objects.
 
+The tables these nodes are configured with are validated by :mod:`hil.scenario`; the
+per-frame delay and loss models are :mod:`hil.delay_models`.
+
 The process shells (``hil plant``, ``hil ecu``, ``hil gateway``, ``hil run``)
 and the lockstep runner drive these objects; none of them sleeps, opens a
 socket or reads a clock.
 
 Modules
 -------
-config
-    The ``[rig]``, ``[plant]``, ``[ecu]`` and ``[gateway]`` scenario tables, validated (:func:`rig_setup`).
 node
     What plant and ECU share: receive checks, state machine, latched fail-safe, heartbeat.
 plant
     :class:`PlantNode`: the Eq. (5) model along the path, tracking-state publisher, fail-safe.
 ecu
     :class:`EcuNode`: :func:`hil.control.factory.make_controller`'s controller on the ECU's clock.
-delay_models
-    Per-frame delay (constant, uniform, truncated normal, CSV trace) and loss (Bernoulli, Gilbert-Elliott) models.
 gateway
     :class:`Gateway`: per-direction delay/loss, per-ID order, applied-delay records.
 lockstep
@@ -35,16 +34,6 @@ run_report
 See docs/rig.md and docs/running.md.
 """
 
-from hil.rig.config import (
-    DelaySpec,
-    EcuConfig,
-    GatewayConfig,
-    LossSpec,
-    PlantConfig,
-    RigConfig,
-    RigSetup,
-    rig_setup,
-)
 from hil.rig.ecu import EcuNode, EcuStats
 from hil.rig.gateway import Gateway, GatewayStats
 from hil.rig.lockstep import LockstepGateway, LockstepResult, dbc_quantizer, quantization_bound_m, run_lockstep
@@ -52,14 +41,6 @@ from hil.rig.node import NodeStats
 from hil.rig.plant import PlantNode, PlantStats
 
 __all__ = [
-    "DelaySpec",
-    "LossSpec",
-    "GatewayConfig",
-    "PlantConfig",
-    "EcuConfig",
-    "RigConfig",
-    "RigSetup",
-    "rig_setup",
     "NodeStats",
     "PlantNode",
     "PlantStats",

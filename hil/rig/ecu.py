@@ -39,21 +39,14 @@ import numpy as np
 from cantools.database.can import Database
 
 from hil.can.enums import ControllerMode, NodeState
-from hil.control.factory import ControllerConfig, check_controller_name, make_controller
+from hil.control.factory import ControllerConfig, make_controller
+from hil.control.registry import controller_info
 from hil.errors import ConfigError
-from hil.rig.config import EcuConfig
 from hil.rig.node import NodeStats, RigNode
-from hil.rig.plant import run_steps
+from hil.scenario.nodes import EcuConfig
+from hil.scenario.plan import run_steps
 
-__all__ = ["EcuNode", "EcuStats", "CONTROLLER_MODES"]
-
-#: ``STEERING_CMD.MODE`` of each controller name.
-CONTROLLER_MODES = {
-    "pid": ControllerMode.PID,
-    "cdob_pid": ControllerMode.MCDOB_PID,
-    "cdob": ControllerMode.CDOB_PID,
-    "smith": ControllerMode.SMITH_PID,
-}
+__all__ = ["EcuNode", "EcuStats"]
 
 
 @dataclass
@@ -78,7 +71,7 @@ class EcuNode(RigNode):
     Parameters
     ----------
     controller
-        Controller name (:data:`hil.control.factory.CONTROLLER_NAMES`).
+        Controller name (:data:`hil.control.registry.CONTROLLER_NAMES`).
     path
         Reference path the ECU knows (for ``curvature_source = "path"``).
     speed_mps
@@ -92,7 +85,9 @@ class EcuNode(RigNode):
     config
         Receive checks and fail-safe rules.
     settle_s
-        Run-out after the path (s): sizes the precomputed curvature table only.
+        Run-out after the path (s): sizes the precomputed curvature table when ``n_steps`` is not given.
+    n_steps
+        Steps of the run (:attr:`hil.scenario.RunPlan.n_steps`): sizes the precomputed curvature table.
     db, run_id
         See :class:`~hil.rig.node.RigNode`.
     """
@@ -111,10 +106,12 @@ class EcuNode(RigNode):
         known_delay_steps: int = 0,
         config: EcuConfig = EcuConfig(),
         settle_s: float = 3.0,
+        n_steps: int | None = None,
         db: Database | None = None,
         run_id: int | None = None,
     ) -> None:
-        self.controller_name = check_controller_name(controller)
+        info = controller_info(controller)
+        self.controller_name = info.name
         if curvature_source not in ("path", "measured"):
             raise ConfigError(f"curvature_source must be 'path' or 'measured', got {curvature_source!r}")
         self.curvature_source = curvature_source
@@ -122,7 +119,7 @@ class EcuNode(RigNode):
         self.speed_mps = float(speed_mps)
         self.controller_config = controller_config
         self.config = config
-        self.mode = CONTROLLER_MODES[controller]
+        self.mode = ControllerMode[info.mode]
         self.controller = make_controller(
             controller,
             speed_mps=speed_mps,
@@ -131,7 +128,7 @@ class EcuNode(RigNode):
             batch_shape=(),
         )
         dt = controller_config.dt_s
-        n = run_steps(path.length_m / self.speed_mps + settle_s, dt)
+        n = run_steps(path.length_m / self.speed_mps + settle_s, dt) if n_steps is None else int(n_steps)
         # The curvature table exactly as the simulator computes it: rho(V * (k * dt)).
         self._rho_list = np.asarray(path.curvature_at(self.speed_mps * (np.arange(n + 1) * dt))).tolist()
         measured = curvature_source == "measured"
@@ -150,34 +147,23 @@ class EcuNode(RigNode):
         self._input_holds = 0
 
     @classmethod
-    def from_scenario(
-        cls, scenario, *, path=None, config: EcuConfig | None = None, known_delay_steps: int | None = None,
-        db: Database | None = None, run_id: int | None = None,
-    ) -> EcuNode:
-        """The ECU of a :class:`hil.scenario.Scenario`.
+    def from_plan(cls, plan, *, config: EcuConfig | None = None, known_delay_steps: int | None = None,
+                  db: Database | None = None, run_id: int | None = None) -> EcuNode:
+        """The ECU of a :class:`hil.scenario.RunPlan`.
 
-        ``config`` defaults to the ``[ecu]`` table; ``known_delay_steps`` (Smith
-        only) to the round trip of the gateway's delay models, each direction's
-        midpoint ``(min + max) / 2`` rounded to whole steps.
+        ``config`` defaults to the ``[ecu]`` table; ``known_delay_steps`` (predictors only) to the
+        plan's nominal round trip, :attr:`hil.scenario.RunPlan.round_trip_delay_steps`.
         """
-        if config is None or known_delay_steps is None:
-            from hil.rig.config import rig_setup
-
-            setup = rig_setup(scenario)
-            config = setup.ecu if config is None else config
-            if known_delay_steps is None:
-                known_delay_steps = sum(
-                    round(sum(setup.gateway.delay(d).bounds_s) / 2.0 / scenario.dt_s) for d in ("fwd", "back")
-                )
+        sc = plan.scenario
         return cls(
-            controller=scenario.controller,
-            path=path if path is not None else scenario.build_path(),
-            speed_mps=scenario.speed_mps,
-            controller_config=scenario.controller_config(),
-            curvature_source=scenario.curvature_source,
-            known_delay_steps=known_delay_steps,
-            config=config,
-            settle_s=scenario.settle_s,
+            controller=sc.controller,
+            path=plan.path,
+            speed_mps=sc.speed_mps,
+            controller_config=sc.controller_config(),
+            curvature_source=sc.curvature_source,
+            known_delay_steps=plan.round_trip_delay_steps if known_delay_steps is None else known_delay_steps,
+            config=plan.ecu if config is None else config,
+            n_steps=plan.n_steps,
             db=db,
             run_id=run_id,
         )

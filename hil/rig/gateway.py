@@ -47,7 +47,7 @@ from cantools.database.can import Database
 from hil.can.codec import E2EEncoder, load_dbc
 from hil.can.enums import FailsafeReason, NodeState
 from hil.errors import ConfigError
-from hil.rig.config import DIRECTIONS, GatewayConfig
+from hil.scenario.gateway import DIRECTIONS, GatewayConfig
 
 __all__ = ["Gateway", "GatewayStats", "DirectionStats", "NOT_FORWARDED", "SEGMENT_OF", "delay_summary"]
 
@@ -151,7 +151,7 @@ class Gateway:
     Parameters
     ----------
     config
-        Delay and loss per direction, seed (:class:`hil.rig.config.GatewayConfig`).
+        Delay and loss per direction, seed (:class:`hil.scenario.GatewayConfig`).
     step_s
         ``None`` for real time (seconds); the step ``dt`` for simulated time
         (lockstep), see the module docstring.

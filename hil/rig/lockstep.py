@@ -35,7 +35,7 @@ import time
 import uuid
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import can
 import numpy as np
@@ -43,10 +43,10 @@ from cantools.database.can import Database
 
 from hil.can.codec import load_dbc
 from hil.errors import SimulationError
-from hil.rig.config import EcuConfig, GatewayConfig, PlantConfig, RigSetup, rig_setup
 from hil.rig.ecu import EcuNode, EcuStats
 from hil.rig.gateway import Gateway, GatewayStats
-from hil.rig.plant import PlantNode, PlantStats, run_steps
+from hil.rig.plant import PlantNode, PlantStats
+from hil.scenario import EcuConfig, GatewayConfig, PlantConfig, RunPlan, plan_run
 
 __all__ = [
     "dbc_quantizer",
@@ -240,13 +240,19 @@ class _Segment:
             self.gw_bus.shutdown()
 
 
+def as_plan(scenario_or_plan, *, clock: str = "lockstep", duration_s: float | None = None, path=None) -> RunPlan:
+    """``scenario_or_plan`` as a :class:`~hil.scenario.RunPlan` (a scenario is planned with the arguments)."""
+    if isinstance(scenario_or_plan, RunPlan):
+        return scenario_or_plan
+    return plan_run(scenario_or_plan, clock=clock, duration_s=duration_s, path=path)
+
+
 def run_lockstep(
-    scenario,
+    plan,
     *,
     path=None,
     duration_s: float | None = None,
     n_steps: int | None = None,
-    setup: RigSetup | None = None,
     gateway_config: GatewayConfig | None = None,
     plant_config: PlantConfig | None = None,
     ecu_config: EcuConfig | None = None,
@@ -258,17 +264,15 @@ def run_lockstep(
 
     Parameters
     ----------
-    scenario
-        A :class:`hil.scenario.Scenario`.
-    path
-        The scenario's path if already built (saves building it again).
-    duration_s, n_steps
-        Run length; default ``[rig].duration_s``, else the simulator's
-        (path length / speed + ``settle_s``).
-    setup
-        The validated rig tables; default :func:`hil.rig.config.rig_setup` of the scenario.
+    plan
+        A :class:`hil.scenario.RunPlan` (or a :class:`hil.scenario.Scenario`, planned here
+        with ``path`` and ``duration_s``).
+    path, duration_s
+        Only with a scenario: its built path, the run length (default: the plan's).
+    n_steps
+        Run only this many steps (default: the plan's).
     gateway_config, plant_config, ecu_config
-        Override one table of ``setup``.
+        Override one table of the scenario.
     bus
         Pass every frame through python-can ``virtual`` buses (one per
         segment) instead of handing the objects over directly.
@@ -284,22 +288,21 @@ def run_lockstep(
         losing frames).
     """
     db = load_dbc() if db is None else db
-    setup = rig_setup(scenario) if setup is None else setup
-    gw_cfg = gateway_config or setup.gateway
-    path = scenario.build_path() if path is None else path
-    dt = scenario.dt_s
-    plant = PlantNode.from_scenario(scenario, path=path, config=plant_config or setup.plant, db=db)
-    known = sum(round(sum(gw_cfg.delay(d).bounds_s) / 2.0 / dt) for d in ("fwd", "back"))
-    ecu = EcuNode.from_scenario(scenario, path=path, config=ecu_config or setup.ecu, known_delay_steps=known, db=db)
-    bridge = LockstepGateway(Gateway(gw_cfg, step_s=dt, db=db))
-    if n_steps is None:
-        duration = duration_s if duration_s is not None else setup.rig.duration_s
-        n_steps = plant.n_steps if duration is None else run_steps(duration, dt)
+    plan = as_plan(plan, duration_s=duration_s, path=path)
+    if gateway_config is not None:  # another gateway: planned again (its nominal delays)
+        plan = plan_run(replace(plan.scenario, gateway=gateway_config), clock=plan.clock,
+                        duration_s=plan.duration_s, path=plan.path)
+    dt = plan.dt_s
+    plant = PlantNode.from_plan(plan, config=plant_config, db=db)
+    ecu = EcuNode.from_plan(plan, config=ecu_config, db=db)
+    bridge = LockstepGateway(Gateway(plan.gateway, step_s=dt, db=db))
+    n_steps = plan.n_steps if n_steps is None else int(n_steps)
+    stall_s = plan.rig.stall_timeout_s
     names = {m.frame_id: m.name for m in db.messages}
     counts = {"ecu": Counter(), "plant": Counter()}
     log: list | None = [] if keep_frames else None
-    seg_ecu = _Segment("ecu", bus, names, counts["ecu"], log, setup.rig.stall_timeout_s)
-    seg_plant = _Segment("plant", bus, names, counts["plant"], log, setup.rig.stall_timeout_s)
+    seg_ecu = _Segment("ecu", bus, names, counts["ecu"], log, stall_s)
+    seg_plant = _Segment("plant", bus, names, counts["plant"], log, stall_s)
 
     t_s = np.arange(n_steps) * dt
     states = np.empty((n_steps, 4))
@@ -384,9 +387,10 @@ def quantization_bound_m(scenario, *, path=None, n_steps: int | None = None, db:
         not linear and the bound does not hold).
     """
     from hil.sim.closed_loop import simulate
+    from hil.sim.scenario_run import run_spec
 
     path = scenario.build_path() if path is None else path
-    spec = scenario.run_spec(path)
+    spec = run_spec(scenario, path)
     db = load_dbc() if db is None else db
     eps, k_in = 1e-6, 1
     calls = {"meas": 0, "cmd": 0}

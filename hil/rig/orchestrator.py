@@ -2,8 +2,8 @@
 
 Sequence (:func:`run_scenario`):
 
-1. validate the scenario (``load_scenario`` + ``rig_setup``), choose the
-   clock, the bus (``auto``: SocketCAN where ``vcan0``/``vcan1`` exist, else
+1. validate the scenario and plan the run (``load_scenario`` + ``plan_run``:
+   clock, duration, steps, delays), choose the bus (``auto``: SocketCAN where ``vcan0``/``vcan1`` exist, else
    the embedded bus) and the run length;
 2. probe the host (:func:`hil.rt.probe.probe_host`, ~1 s, under the nodes'
    scheduling): ``host_probe.json``, later ``summary.json`` and the MCAP's
@@ -405,23 +405,14 @@ def run_scenario(options: RunOptions) -> RunResult:
     RigProcessError
         A process did not come up (the run folder then holds its log).
     """
-    from hil.rig.config import rig_setup
-    from hil.rig.plant import run_steps
     from hil.rig.process import write_stats
-    from hil.scenario import load_scenario
+    from hil.scenario import load_scenario, plan_run
 
-    scenario = load_scenario(options.scenario_file)
-    setup = rig_setup(scenario)
-    for w in setup.warnings:
+    plan = plan_run(load_scenario(options.scenario_file), clock=options.clock, duration_s=options.duration_s)
+    scenario, clock, duration, n_steps = plan.scenario, plan.clock, plan.duration_s, plan.n_steps
+    for w in plan.warnings:
         log.warning("hil run: %s", w)
-    clock = options.clock or setup.rig.clock
-    if clock not in ("realtime", "lockstep"):
-        raise ConfigError(f"--clock must be realtime or lockstep, got {clock!r}")
-    if options.duration_s is not None and not options.duration_s > 0:
-        raise ConfigError(f"--duration must be > 0 s, got {options.duration_s}")
-    path = scenario.build_path()
-    duration = options.duration_s or setup.rig.duration_s or path.length_m / scenario.speed_mps + scenario.settle_s
-    n_steps = run_steps(duration, scenario.dt_s)
+    path = plan.path
     kind = _resolve_bus(options.bus)
     for node, cpu in options.cpus.items():
         if node not in ("plant", "ecu", "gateway", "broker") or not 0 <= int(cpu) < (os.cpu_count() or 1):
@@ -436,7 +427,7 @@ def run_scenario(options: RunOptions) -> RunResult:
         from hil.logs.hostprobe import probe_metadata
 
         write_stats(run_dir / "host_probe.json", probe_metadata(probe))
-        timeout = min(setup.plant.command_timeout_s, setup.ecu.input_timeout_s)
+        timeout = min(plan.plant.command_timeout_s, plan.ecu.input_timeout_s)
         if clock == "realtime" and probe.wake_latency.max_s > 0.5 * timeout:
             log.warning("hil run: the host stalled for %.0f ms during its timing probe, more than half the fail-safe "
                         "timeout (%.0f ms): a longer stall latches INPUT_TIMEOUT without a fault (docs/running.md)",
@@ -520,13 +511,13 @@ def run_scenario(options: RunOptions) -> RunResult:
         monitor.send_control(RigCommand.START)
         # After a death, wait long enough for the plant's fail-safe to latch and be logged: the last
         # command still crossing the gateway, then the command timeout.
-        grace = max(options.crash_grace_s, setup.gateway.fwd.bounds_s[1] + setup.plant.command_timeout_s + 0.25)
+        grace = max(options.crash_grace_s, plan.gateway.fwd.bounds_s[1] + plan.plant.command_timeout_s + 0.25)
         options = replace(options, crash_grace_s=grace)
         _supervise(monitor, children, options, clock=clock, n_steps=n_steps, dt_s=scenario.dt_s,
-                   startup_s=max(setup.plant.startup_timeout_s, setup.ecu.startup_timeout_s),
+                   startup_s=plan.startup_s,
                    interrupted=interrupted, outcome=outcome, label=f"{scenario.name} ({clock}, {kind})")
     finally:
-        drain_s = max(setup.gateway.delay(d).bounds_s[1] for d in ("fwd", "back")) + 0.05
+        drain_s = plan.gateway.max_delay_s + 0.05
         stop_info = _shutdown(monitor, children, server, drain_s=drain_s)
         for s, h in old_handlers.items():
             signal.signal(s, h)
@@ -534,8 +525,7 @@ def run_scenario(options: RunOptions) -> RunResult:
 
     elapsed = time.monotonic() - t_start if t_start is not None else 0.0
     summary = build_summary(
-        run_dir, scenario=scenario, setup=setup, clock=clock, bus=kind, n_steps=n_steps, duration_s=duration,
-        probe=probe, probe_realtime=probe_rt, wall_s=elapsed,
+        run_dir, plan=plan, bus=kind, probe=probe, probe_realtime=probe_rt, wall_s=elapsed,
         processes={n: {"pid": c.pid, "returncode": c.proc.returncode, "exited_by_itself_at_s": c.exit_t_s}
                    for n, c in children.items()},
         outcome=outcome, monitor_failsafe=monitor.failsafe if monitor else {}, stop_info=stop_info,

@@ -52,18 +52,14 @@ from hil.can.codec import cycle_time_s, quantization_step
 from hil.can.enums import FailsafeReason, NodeState
 from hil.control.limits import SteeringLimits
 from hil.model import TABLE1, PathTrackingModel, VehicleParams
-from hil.rig.config import PlantConfig
+from hil.scenario.nodes import PlantConfig
 from hil.rig.node import NodeStats, RigNode
+from hil.scenario.plan import run_steps
 
-__all__ = ["PlantNode", "PlantStats", "run_steps"]
+__all__ = ["PlantNode", "PlantStats"]
 
 _U16 = 0x10000
 _PERIODIC = ("VEHICLE_STATE", "VEHICLE_POSE", "PATH_PROGRESS")
-
-
-def run_steps(duration_s: float, dt_s: float) -> int:
-    """Steps of a run of ``duration_s``: ``ceil(duration / dt)`` as the offline simulator counts them."""
-    return math.ceil(round(duration_s / dt_s, 6))
 
 
 @dataclass
@@ -104,7 +100,9 @@ class PlantNode(RigNode):
     params
         Vehicle parameters (Table 1).
     settle_s
-        Straight run-out after the path's end (s); sets :attr:`n_steps`.
+        Straight run-out after the path's end (s); sets :attr:`n_steps` when that is not given.
+    n_steps
+        Steps of the run (:attr:`hil.scenario.RunPlan.n_steps`); sizes the curvature table.
     db
         The DBC (``None`` loads the rig's).
     run_id
@@ -124,6 +122,7 @@ class PlantNode(RigNode):
         limits: SteeringLimits = SteeringLimits(),
         params: VehicleParams = TABLE1,
         settle_s: float = 3.0,
+        n_steps: int | None = None,
         db: Database | None = None,
         run_id: int | None = None,
     ) -> None:
@@ -133,7 +132,7 @@ class PlantNode(RigNode):
         self.model = PathTrackingModel.at_speed(speed_mps, params).discretize(dt_s)
         self.speed_mps = self.model.continuous.speed_mps
         self.preview_distance_m = self.model.continuous.preview_distance_m
-        self.n_steps = run_steps(path.length_m / self.speed_mps + settle_s, dt_s)
+        self.n_steps = run_steps(path.length_m / self.speed_mps + settle_s, dt_s) if n_steps is None else int(n_steps)
         # The curvature table exactly as the simulator computes it: rho(V * (k * dt)).
         self._rho_table = np.asarray(path.curvature_at(self.speed_mps * (np.arange(self.n_steps + 1) * dt_s)))
         self._rho_list = self._rho_table.tolist()
@@ -159,25 +158,12 @@ class PlantNode(RigNode):
         self._limit_violations = 0
 
     @classmethod
-    def from_scenario(
-        cls, scenario, *, path=None, config: PlantConfig | None = None, db: Database | None = None,
-        run_id: int | None = None,
-    ) -> PlantNode:
-        """The plant of a :class:`hil.scenario.Scenario` (``[plant]`` table unless ``config`` is given)."""
-        if config is None:
-            from hil.rig.config import rig_setup
-
-            config = rig_setup(scenario).plant
-        return cls(
-            path=path if path is not None else scenario.build_path(),
-            speed_mps=scenario.speed_mps,
-            dt_s=scenario.dt_s,
-            config=config,
-            limits=scenario.limits,
-            settle_s=scenario.settle_s,
-            db=db,
-            run_id=run_id,
-        )
+    def from_plan(cls, plan, *, config: PlantConfig | None = None, db: Database | None = None,
+                  run_id: int | None = None) -> PlantNode:
+        """The plant of a :class:`hil.scenario.RunPlan` (its ``[plant]`` table unless ``config`` is given)."""
+        sc = plan.scenario
+        return cls(path=plan.path, speed_mps=sc.speed_mps, dt_s=plan.dt_s, config=plan.plant if config is None else config,
+                   limits=sc.limits, n_steps=plan.n_steps, db=db, run_id=run_id)
 
     def _reset_node(self) -> None:
         self.x = np.zeros(4)

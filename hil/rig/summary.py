@@ -100,15 +100,16 @@ def rig_trace(analysis, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
     return uniq, e_y[first]
 
 
-def _offline(scenario, setup, steps: np.ndarray, e_y: np.ndarray) -> dict:
+def _offline(plan, steps: np.ndarray, e_y: np.ndarray) -> dict:
     from dataclasses import replace
 
     from hil.rig.lockstep import dbc_quantizer
     from hil.sim.closed_loop import simulate
+    from hil.sim.scenario_run import run_spec
 
-    dt = scenario.dt_s
-    delays = {d: round(sum(setup.gateway.delay(d).bounds_s) / 2.0 / dt) * dt for d in ("fwd", "back")}
-    spec = replace(scenario.run_spec(), delay_fwd_s=delays["fwd"], delay_back_s=delays["back"])
+    scenario = plan.scenario
+    delays = {d: plan.delay_steps(d) * plan.dt_s for d in ("fwd", "back")}
+    spec = replace(run_spec(plan), delay_fwd_s=delays["fwd"], delay_back_s=delays["back"])
     kw = dict(config=scenario.controller_config(), settle_s=scenario.settle_s)
     plain = simulate([spec], **kw)
     quant = simulate([spec], measurement_quantizer=dbc_quantizer("TRACKING_STATE", "E_Y"),
@@ -217,7 +218,7 @@ def _forwarded_not_logged(decoded, gw: dict) -> dict:
     return out
 
 
-def build_summary(run_dir, *, scenario, setup, clock: str, bus: str, n_steps: int, duration_s: float, probe=None,
+def build_summary(run_dir, *, plan, bus: str, probe=None,
                   probe_realtime: dict | None = None, wall_s: float = 0.0, processes: dict | None = None,
                   outcome: dict | None = None, monitor_failsafe: dict | None = None,
                   stop_info: dict | None = None, write: bool = True) -> dict:
@@ -231,6 +232,7 @@ def build_summary(run_dir, *, scenario, setup, clock: str, bus: str, n_steps: in
     from hil.logs.hostprobe import probe_metadata
 
     run_dir = Path(run_dir)
+    scenario, clock, n_steps, duration_s = plan.scenario, plan.clock, plan.n_steps, plan.duration_s
     outcome = dict(outcome or {"status": "ok", "message": ""})
     nodes = {n: _read_json(run_dir / "nodes" / f"{n}.json") for n in NODES}
     notes: list[str] = []
@@ -261,7 +263,7 @@ def build_summary(run_dir, *, scenario, setup, clock: str, bus: str, n_steps: in
         _, py = analysis.decoded.signal("VEHICLE_POSE", "Y", "plant")
         traces.update(pose_x_m=px, pose_y_m=py, analysis=analysis)
     try:
-        off = _offline(scenario, setup, steps, e_y)
+        off = _offline(plan, steps, e_y)
         traces["offline"] = off.pop("_traces")
         s["offline"] = off
         if analysis is not None and "ey_diff_max_m" in off:
@@ -281,7 +283,7 @@ def build_summary(run_dir, *, scenario, setup, clock: str, bus: str, n_steps: in
     for d in ("fwd", "back"):
         s[f"delay_{d}_s"] = {k: gw[d]["applied_s"][k] for k in ("n", "p50", "p99", "max", "mean")} if gw else None
     s["delay_lateness_s"] = {d: gw[d]["late_s"] for d in ("fwd", "back")} if gw else None
-    s["delay_requested"] = gw["models"] if gw else {d: {"delay": setup.gateway.delay(d).kind} for d in ("fwd", "back")}
+    s["delay_requested"] = gw["models"] if gw else {d: {"delay": plan.gateway.delay(d).kind} for d in ("fwd", "back")}
     if gw is None:
         notes.append("no gateway statistics (nodes/gateway.json): applied delays unknown")
     if analysis is not None:
@@ -289,7 +291,7 @@ def build_summary(run_dir, *, scenario, setup, clock: str, bus: str, n_steps: in
         s["loop_latency_s"] = _loop_latency(analysis.decoded)
         age_steps, age = command_age(analysis.decoded, scenario.dt_s)
         keep = (age_steps >= 0) & (age_steps < n_steps)
-        nominal = scenario.dt_s + sum(sum(setup.gateway.delay(d).bounds_s) / 2.0 for d in ("fwd", "back"))
+        nominal = plan.dt_s + sum(plan.gateway.delay(d).nominal_s for d in ("fwd", "back"))
         s["command_age_s"] = {**distribution(age[keep]), "nominal": nominal}
         s["period_jitter_s"] = {pj.key: {**_dist(pj.jitter), "late_frames": pj.late_frames,
                                          "cycles_missed": pj.cycles_missed} for pj in analysis.messages}

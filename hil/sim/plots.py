@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from hil.control.factory import CONTROLLER_LABELS  # noqa: E402
+from hil.control.registry import CONTROLLER_LABELS  # noqa: E402
 
 __all__ = ["vehicle_xy", "plot_matrix_path"]
 
