@@ -44,7 +44,14 @@ Loss models (``[gateway].loss`` / ``.fwd_loss`` / ``.back_loss``):
 
 Randomness: every model takes a :class:`numpy.random.Generator` and draws in
 blocks (:data:`BLOCK`) for speed; the sequence of values depends only on the
-generator's seed, not on when the gateway asks for them.
+generator's seed, not on when the gateway asks for them. The gateway keeps one
+delay model and one loss model per *frame stream* (one arbitration ID in one
+direction), each with its own generators (:func:`stream_generators`), so a
+stream's delays and losses depend on the seed and on its own frames only, not
+on the other IDs' traffic: the offline simulator reproduces the gateway exactly
+by running the same models on the control streams alone
+(:mod:`hil.delay_stream`). A Gilbert-Elliott chain therefore advances once per
+frame *of its stream*: bursts hit each stream independently.
 """
 
 from __future__ import annotations
@@ -61,6 +68,8 @@ from hil.errors import ConfigError
 
 __all__ = [
     "BLOCK",
+    "DIRECTION_INDEX",
+    "stream_generators",
     "FrameDelayModel",
     "ConstantFrameDelay",
     "UniformFrameDelay",
@@ -75,6 +84,22 @@ __all__ = [
 
 #: Random numbers drawn per refill of a model's buffer.
 BLOCK = 4096
+
+#: Gateway direction -> its index in a stream's seed (``fwd`` = ECU -> plant, ``back`` = plant -> ECU).
+DIRECTION_INDEX = {"fwd": 0, "back": 1}
+
+
+def stream_generators(seed: int, direction: str, frame_id: int, is_extended: bool = False
+                      ) -> tuple[np.random.Generator, np.random.Generator]:
+    """The delay and the loss generator of one frame stream (ID ``frame_id`` in ``direction``).
+
+    Both come from ``SeedSequence(seed, spawn_key=(direction, extended, frame_id, purpose))``
+    with ``purpose`` 0 for the delay and 1 for the loss: the one definition of the gateway's
+    random streams, shared by :class:`hil.rig.gateway.Gateway` and :mod:`hil.delay_stream`.
+    """
+    key = (DIRECTION_INDEX[direction], int(bool(is_extended)), int(frame_id))
+    return tuple(np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(seed), spawn_key=key + (p,))))
+                 for p in (0, 1))
 
 
 class _Block:

@@ -13,19 +13,21 @@ symbolic link to it.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import can
 import cantools
+import numpy as np
 from cantools.database.can import Database, Message
 
 from hil.can import e2e
 from hil.errors import DbcError
 
 __all__ = [
+    "dbc_quantizer",
     "CRC_SIGNAL",
     "COUNTER_SIGNAL",
     "DATA_ID_ATTRIBUTE",
@@ -364,3 +366,36 @@ class E2EEncoder:
             dlc=len(data),
             timestamp=timestamp_s,
         )
+
+
+def dbc_quantizer(message: str, signal: str, *, db: Database | None = None, clip: bool = True) -> Callable:
+    """What a signal's trip through the bus does to a value: cantools' encode + decode, vectorized.
+
+    cantools encodes ``raw = round((v - offset) / scale)`` (Python's
+    ``round``: nearest, ties to even, as :func:`numpy.round`) and decodes
+    ``raw * scale + offset``; with ``clip`` (the nodes' encoders clip) the
+    value is first clipped to the signal's DBC range. The returned function
+    does exactly these float operations on arrays.
+
+    Parameters
+    ----------
+    message, signal
+        DBC message and signal names, e.g. ``("TRACKING_STATE", "E_Y")``.
+    db
+        The DBC (``None`` loads the rig's).
+    clip
+        Clip to the DBC range first.
+    """
+    db = load_dbc() if db is None else db
+    sig = db.get_message_by_name(message).get_signal_by_name(signal)
+    scale, offset = sig.scale, sig.offset
+    lo, hi = float(sig.minimum), float(sig.maximum)
+
+    def quantize(v):
+        v = np.asarray(v, dtype=float)
+        if clip:
+            v = np.minimum(np.maximum(v, lo), hi)
+        return np.round((v - offset) / scale) * scale + offset
+
+    quantize.__doc__ = f"{message}.{signal} through the bus (scale {scale:g}, offset {offset:g})"
+    return quantize

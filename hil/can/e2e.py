@@ -42,6 +42,7 @@ __all__ = [
     "p01_check",
     "counter_next",
     "counter_delta",
+    "sequence_check",
 ]
 
 #: Number of distinct valid alive-counter values in Profile 1 (0..14).
@@ -207,3 +208,34 @@ def counter_delta(previous: int, current: int) -> int:
     frames were lost (or that the frame is out of sequence).
     """
     return (current - previous) % COUNTER_MODULO
+
+
+def sequence_check(reference: int | None, counter: int, max_delta: int) -> tuple[str | None, int]:
+    """The Profile 1 sequence rule a receiver applies to a valid-CRC frame's alive counter.
+
+    Parameters
+    ----------
+    reference
+        The counter of the last accepted frame (or the last jumped-to value); ``None``
+        for the first frame or the first after a timeout (Profile 1 ``INITIAL``: accepted
+        whatever its counter).
+    counter
+        The frame's counter (0..14).
+    max_delta
+        Largest accepted step (1..14).
+
+    Returns
+    -------
+    (reject_reason, lost)
+        ``(None, delta - 1)`` when accepted (``delta - 1`` frames inferred lost),
+        ``("stale_counter", 0)`` for a repetition, ``("counter_jump", 0)`` for a step
+        beyond ``max_delta`` (the receiver then takes ``counter`` as its new reference).
+    """
+    if reference is None:
+        return None, 0
+    delta = counter_delta(reference, counter)
+    if delta == 0:
+        return "stale_counter", 0
+    if delta > max_delta:
+        return "counter_jump", 0
+    return None, delta - 1

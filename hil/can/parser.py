@@ -281,16 +281,14 @@ class CanParser:
             if counter > e2e.COUNTER_MAX:
                 self._reject(st, "bad_counter")
                 return None
-            if st.counter is not None and not st.timed_out(now_s):
-                delta = e2e.counter_delta(st.counter, counter)
-                if delta == 0:
-                    self._reject(st, "stale_counter")
-                    return None
-                if delta > self.max_delta_counter:
+            reference = None if st.timed_out(now_s) else st.counter
+            reason, lost = e2e.sequence_check(reference, counter, self.max_delta_counter)
+            if reason is not None:
+                if reason == "counter_jump":
                     st.counter = counter  # resynchronise on the new sequence
-                    self._reject(st, "counter_jump")
-                    return None
-                st.frames_lost += delta - 1
+                self._reject(st, reason)
+                return None
+            st.frames_lost += lost
         try:
             values = decode_payload(st.message, data)
         except Exception:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path as FsPath
 
 from hil.cli.progress import Progress
@@ -59,15 +60,19 @@ def _run_paper(args: argparse.Namespace) -> int:
 
 
 def _run_scenario(args: argparse.Namespace) -> int:
-    from hil.scenario import load_scenario
+    from hil.scenario import load_scenario, plan_run
     from hil.sim.paper import summary_table, write_results_csv
-    from hil.sim.scenario_run import run_spec, simulate_scenario
+    from hil.sim.scenario_run import plan_streams, run_spec, simulate_scenario
 
     scenario = load_scenario(args.scenario)
+    plan = plan_run(scenario, clock="lockstep")
     out = args.out or FsPath("out/sim") / scenario.name
     out.mkdir(parents=True, exist_ok=True)
-    spec = run_spec(scenario)
-    result = simulate_scenario(scenario, path=spec.path, progress=Progress(f"simulating {scenario.name}"))
+    spec = run_spec(plan)
+    streams = plan_streams(plan)
+    for note in streams.notes(plan):
+        print(f"hil sim: note: {note}", file=sys.stderr)
+    result = simulate_scenario(plan, streams=streams, progress=Progress(f"simulating {scenario.name}"))
     m = result.metrics[0]
     row = {"path": spec.path.name, "controller": spec.controller,
            "delay_s": scenario.delay_fwd_s + scenario.delay_back_s, **m.as_dict()}

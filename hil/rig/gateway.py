@@ -47,6 +47,7 @@ from cantools.database.can import Database
 from hil.can.codec import E2EEncoder, load_dbc
 from hil.can.enums import FailsafeReason, NodeState
 from hil.errors import ConfigError
+from hil.delay_models import stream_generators
 from hil.scenario.gateway import DIRECTIONS, GatewayConfig
 
 __all__ = ["Gateway", "GatewayStats", "DirectionStats", "NOT_FORWARDED", "SEGMENT_OF", "delay_summary"]
@@ -136,13 +137,28 @@ class GatewayStats:
 
 
 class _Direction:
-    def __init__(self, spec_delay, spec_loss, rng_delay, rng_loss) -> None:
-        self.delay = spec_delay.build(rng_delay)
-        self.loss = spec_loss.build(rng_loss)
+    """One direction: its models' specs, the per-stream models (built on first use), queue and counters."""
+
+    def __init__(self, name: str, spec_delay, spec_loss, seed: int) -> None:
+        self.name = name
+        self.spec_delay, self.spec_loss, self.seed = spec_delay, spec_loss, seed
+        self.streams: dict = {}
         self.heap: list = []
         self.last_release: dict = {}
         self.stats = DirectionStats()
         self.released_since_sync = 0
+
+    def stream(self, key_id: tuple[int, bool]):
+        """``(delay model, loss model)`` of the frame stream ``(frame_id, extended)``."""
+        models = self.streams.get(key_id)
+        if models is None:
+            rng_delay, rng_loss = stream_generators(self.seed, self.name, *key_id)
+            models = self.streams[key_id] = (self.spec_delay.build(rng_delay), self.spec_loss.build(rng_loss))
+        return models
+
+    def describe(self) -> dict:
+        rng = np.random.default_rng(0)  # a model's description does not depend on its draws
+        return {"delay": self.spec_delay.build(rng).describe(), "loss": self.spec_loss.build(rng).describe()}
 
 
 class Gateway:
@@ -162,10 +178,11 @@ class Gateway:
 
     Notes
     -----
-    Random streams: the seed feeds :class:`numpy.random.SeedSequence`, whose
-    four children drive fwd delay, fwd loss, back delay and back loss; so a
-    direction's delays do not change when a loss model is added, and the run
-    is reproducible from the seed alone.
+    Random streams: each frame stream (one ID in one direction) has its own delay and loss
+    model with its own generators (:func:`hil.delay_models.stream_generators`), created at its
+    first frame; so a stream's delays do not change when a loss model is added or when other
+    IDs' traffic changes, and the run is reproducible from the seed alone. The offline
+    simulator runs the same models on the control streams (:mod:`hil.delay_stream`).
     """
 
     def __init__(
@@ -182,12 +199,7 @@ class Gateway:
         self.step_s = None if step_s is None else float(step_s)
         self.start_s = float(start_s)
         self.db = load_dbc() if db is None else db
-        children = np.random.SeedSequence(config.seed).spawn(4)
-        rngs = [np.random.Generator(np.random.PCG64(c)) for c in children]
-        self._dirs = {
-            "fwd": _Direction(config.fwd, config.fwd_loss, rngs[0], rngs[1]),
-            "back": _Direction(config.back, config.back_loss, rngs[2], rngs[3]),
-        }
+        self._dirs = {d: _Direction(d, config.delay(d), config.loss(d), config.seed) for d in DIRECTIONS}
         self._not_forwarded = {self.db.get_message_by_name(n).frame_id for n in NOT_FORWARDED}
         self._seq = itertools.count()
         # One encoder per segment: each segment carries its own alive-counter sequence.
@@ -235,10 +247,11 @@ class Gateway:
         if fid in self._not_forwarded and not key_id[1]:
             st.not_forwarded += 1
             return False
-        if d.loss.lost():
+        delay, loss = d.stream(key_id)
+        if loss.lost():
             st.lost += 1
             return False
-        sampled = d.delay.sample(now_s - self.start_s)
+        sampled = delay.sample(now_s - self.start_s)
         t0 = self._key(now_s)
         release = t0 + (sampled if self.step_s is None else round(sampled / self.step_s))
         prev = d.last_release.get(key_id)
@@ -329,6 +342,6 @@ class Gateway:
             fwd=self._dirs["fwd"].stats,
             back=self._dirs["back"].stats,
             models={
-                n: {"delay": d.delay.describe(), "loss": d.loss.describe()} for n, d in self._dirs.items()
+                n: d.describe() for n, d in self._dirs.items()
             } | {"seed": self.config.seed, "step_s": self.step_s},
         )

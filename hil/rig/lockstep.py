@@ -34,14 +34,13 @@ from __future__ import annotations
 import time
 import uuid
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import can
 import numpy as np
 from cantools.database.can import Database
 
-from hil.can.codec import load_dbc
+from hil.can.codec import dbc_quantizer, load_dbc
 from hil.errors import SimulationError
 from hil.rig.ecu import EcuNode, EcuStats
 from hil.rig.gateway import Gateway, GatewayStats
@@ -62,39 +61,6 @@ __all__ = [
 PLANT_END_OF_STEP = "TRACKING_AUX"
 #: The frame that ends the ECU's transmissions of a step.
 ECU_END_OF_STEP = "STEERING_CMD"
-
-
-def dbc_quantizer(message: str, signal: str, *, db: Database | None = None, clip: bool = True) -> Callable:
-    """What a signal's trip through the bus does to a value: cantools' encode + decode, vectorized.
-
-    cantools encodes ``raw = round((v - offset) / scale)`` (Python's
-    ``round``: nearest, ties to even, as :func:`numpy.round`) and decodes
-    ``raw * scale + offset``; with ``clip`` (the nodes' encoders clip) the
-    value is first clipped to the signal's DBC range. The returned function
-    does exactly these float operations on arrays.
-
-    Parameters
-    ----------
-    message, signal
-        DBC message and signal names, e.g. ``("TRACKING_STATE", "E_Y")``.
-    db
-        The DBC (``None`` loads the rig's).
-    clip
-        Clip to the DBC range first.
-    """
-    db = load_dbc() if db is None else db
-    sig = db.get_message_by_name(message).get_signal_by_name(signal)
-    scale, offset = sig.scale, sig.offset
-    lo, hi = float(sig.minimum), float(sig.maximum)
-
-    def quantize(v):
-        v = np.asarray(v, dtype=float)
-        if clip:
-            v = np.minimum(np.maximum(v, lo), hi)
-        return np.round((v - offset) / scale) * scale + offset
-
-    quantize.__doc__ = f"{message}.{signal} through the bus (scale {scale:g}, offset {offset:g})"
-    return quantize
 
 
 class LockstepGateway:

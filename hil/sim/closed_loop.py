@@ -57,6 +57,9 @@ class RunSpec:
         ``"path"``: the controller knows the curvature at the current time from the
         path (the paper's "known disturbance"); ``"measured"``: it uses the
         curvature received with ``e_y`` (delayed like it).
+    known_delay_steps
+        Round-trip delay a predictor controller is told (steps); ``None``: the two
+        constant delays in whole steps (a scenario's plan gives its nominal delay).
     """
 
     path: object
@@ -65,6 +68,7 @@ class RunSpec:
     delay_back_s: float = 0.0
     speed_mps: float = 10.0
     curvature_source: str = "path"
+    known_delay_steps: int | None = None
 
     def __post_init__(self) -> None:
         check_controller_name(self.controller)
@@ -117,6 +121,7 @@ def simulate(
     divergence_bound_m: float = 1.0,
     delay_fwd: DelayModel | None = None,
     delay_back: DelayModel | None = None,
+    delay_rho: DelayModel | None = None,
     measurement_quantizer: Callable[[np.ndarray], np.ndarray] | None = None,
     command_quantizer: Callable[[np.ndarray], np.ndarray] | None = None,
     progress: ProgressFn | None = None,
@@ -135,7 +140,10 @@ def simulate(
     divergence_bound_m
         A run whose ``|e_y|`` exceeds this is reported unstable (m).
     delay_fwd, delay_back
-        Delay models overriding the runs' constant delays (batch shape ``(len(runs),)``).
+        Delay models overriding the runs' constant delays (batch shape ``(len(runs),)``),
+        e.g. the gateway's per-frame models (:mod:`hil.delay_stream`).
+    delay_rho
+        Delay of the measured curvature (``curvature_source = "measured"``; default: ``delay_back``).
     measurement_quantizer, command_quantizer
         Applied to ``e_y`` before the ECU sees it and to the command before the
         plant applies it, e.g. the DBC's scale (``hil.can.codec``), so the offline
@@ -165,9 +173,10 @@ def simulate(
     if delay_fwd is not None or delay_back is not None:  # user models are in the caller's order
         fwd = _Reordered(fwd, order) if delay_fwd is not None else fwd
         back = _Reordered(back, order) if delay_back is not None else back
+    rho_delay = back if delay_rho is None else _Reordered(delay_rho, order)
     fwd_line = DelayLine((n_runs,), fwd.max_steps)
     back_line = DelayLine((n_runs,), back.max_steps)
-    rho_line = DelayLine((n_runs,), back.max_steps)
+    rho_line = DelayLine((n_runs,), rho_delay.max_steps)
     measured_rho = np.array([r.curvature_source == "measured" for r in sruns])
 
     groups: list[_Group] = []
@@ -177,7 +186,7 @@ def simulate(
         stop = start
         while stop < n_runs and (sruns[stop].controller, sruns[stop].speed_mps) == key:
             stop += 1
-        known = fwd.steps_at(0)[start:stop] + back.steps_at(0)[start:stop]
+        known = np.array([_known_delay_steps(r, dt) for r in sruns[start:stop]], dtype=np.int64)
         ctrl = make_controller(
             key[0], speed_mps=key[1], config=config, known_delay_steps=known, batch_shape=(stop - start,)
         )
@@ -209,7 +218,7 @@ def simulate(
             y_meas = back_line.push_and_read(y_sent, back.steps_at(k))
             rho_ctrl = rho_k
             if any_measured:
-                rho_ctrl = np.where(measured_rho, rho_line.push_and_read(rho_k, back.steps_at(k)), rho_k)
+                rho_ctrl = np.where(measured_rho, rho_line.push_and_read(rho_k, rho_delay.steps_at(k)), rho_k)
             for g in groups:
                 u[g.rows] = g.controller.update(y_meas[g.rows], rho_ctrl[g.rows])
             steer[:, k] = u
@@ -232,6 +241,13 @@ def simulate(
         for i in range(n_runs)
     ]
     return result
+
+
+def _known_delay_steps(run: RunSpec, dt_s: float) -> int:
+    """The round trip a predictor in ``run`` is told (steps)."""
+    if run.known_delay_steps is not None:
+        return int(run.known_delay_steps)
+    return round(run.delay_fwd_s / dt_s) + round(run.delay_back_s / dt_s)
 
 
 class _Reordered(DelayModel):
