@@ -28,7 +28,8 @@ NODES = {"ECU", "PLANT", "GATEWAY", "LOGGER", "RIG"}
 REQUIRED = {
     "STEERING_CMD": ({"DELTA_F", "DELTA_F_RATE", "MODE", "STEP"}, 1),
     "TRACKING_STATE": ({"E_Y", "DPSI_P", "STEP"}, 1),
-    "TRACKING_AUX": ({"RHO_REF", "V", "STEP"}, 1),
+    "TRACKING_AUX": ({"RHO_REF", "CMD_COUNTER", "CMD_AGE", "STEP"}, 1),
+    "ACTUATOR_STATE": ({"DELTA_APPLIED", "V", "STEP"}, 10),
     "VEHICLE_STATE": ({"BETA", "R", "PSI"}, 10),
     "VEHICLE_POSE": ({"X", "Y"}, 10),
     "PATH_PROGRESS": ({"S", "STEP", "PATH_DONE"}, 10),

@@ -78,11 +78,36 @@ def test_plant_publishes_tracking_frames_every_step_and_the_others_at_their_cycl
             assert got[0] == "PLANT_STATUS"
         ts, ta = by_name(db, frames, "TRACKING_STATE")[0], by_name(db, frames, "TRACKING_AUX")[0]
         assert ts["STEP"] == ta["STEP"] == k
+        assert (ta["CMD_AGE"], ta["CMD_COUNTER"]) == (4095, 15)  # no command yet
         for n in got:
             counts[n] = counts.get(n, 0) + 1
-    # DBC GenMsgCycleTime: 1 ms, 1 ms, 10 ms x 3, 100 ms.
+    # DBC GenMsgCycleTime: 1 ms, 1 ms, 10 ms x 4, 100 ms.
     assert counts == {"TRACKING_STATE": 1000, "TRACKING_AUX": 1000, "VEHICLE_STATE": 100, "VEHICLE_POSE": 100,
-                      "PATH_PROGRESS": 100, "PLANT_STATUS": 10}
+                      "PATH_PROGRESS": 100, "ACTUATOR_STATE": 100, "PLANT_STATUS": 10}
+
+
+def test_tracking_aux_names_the_applied_command_and_its_loop_delay(path, db):
+    # Lockstep order: the plant publishes step n, the ECU answers e_y[n] with STEP = n, the gateway
+    # releases it d steps later after the plant's step n + d, and the plant applies it over
+    # [n + d, n + d + 1]: at step n + d + 1, CMD_AGE = (n + d + 1 - 1) - n = d, the loop's round trip.
+    plant = make_plant(path, db, config=PlantConfig(startup_timeout_s=5.0))
+    enc = E2EEncoder(db)
+    d, pending = 7, {}
+    for n in range(60):
+        frames = plant.step(n, n * DT)
+        aux = by_name(db, frames, "TRACKING_AUX")[0]
+        if n > d:
+            k = n - 1 - d  # the command applied over [n-1, n] answered step k
+            assert aux["CMD_AGE"] == d and aux["CMD_COUNTER"] == k % 15
+            assert plant.delta_applied_rad == pytest.approx(1e-3 * k, abs=1e-5)
+            for act in by_name(db, frames, "ACTUATOR_STATE"):
+                assert act["DELTA_APPLIED"] == pytest.approx(1e-3 * k, abs=1e-5) and act["STEP"] == n
+        else:
+            assert aux["CMD_AGE"] == 4095 and aux["CMD_COUNTER"] == 15
+        pending.setdefault(n + d, []).append(
+            enc.encode("STEERING_CMD", {"MODE": 2, "DELTA_F": 1e-3 * n, "DELTA_F_RATE": 0.0, "STEP": n}))
+        for m in pending.pop(n, []):
+            plant.on_frame(m, n * DT)
 
 
 def test_plant_step_wraps_at_16_bits_and_skipped_slots_are_integrated(path, db):
@@ -407,7 +432,7 @@ def test_ecu_measured_curvature_uses_rho_ref_and_watches_it(path, db):
     for k in range(60):
         ecu.on_frame(tracking(enc, 0.0, step=k), k * DT)
         if k < 20:
-            aux = enc.encode("TRACKING_AUX", {"RHO_REF": 0.01, "V": V, "STEP": k})
+            aux = enc.encode("TRACKING_AUX", {"RHO_REF": 0.01, "CMD_COUNTER": 15, "CMD_AGE": 4095, "STEP": k})
             ecu.on_frame(aux, k * DT)
         ecu.step(k, k * DT)
         if k < 20:

@@ -17,7 +17,12 @@ as :func:`hil.sim.closed_loop.simulate`):
    ``PATH_PROGRESS`` at their DBC cycle times (phase-shifted by one step each
    so they do not bunch), then ``TRACKING_STATE`` and ``TRACKING_AUX`` every
    step, last (``STEP = n mod 2^16``); the ``PLANT_STATUS`` heartbeat every
-   100 ms and at once when the fail-safe latches, first.
+   100 ms and at once when the fail-safe latches, first. ``TRACKING_AUX``
+   also says which command was applied over ``[n-1, n]``: its alive counter
+   and its loop delay ``CMD_AGE = (n - 1) - STEERING_CMD.STEP``, how old the
+   ``e_y`` it was computed from was when it took effect (the round trip a
+   predictor needs, and what lets a real-time run be re-simulated exactly);
+   ``ACTUATOR_STATE`` (10 ms) logs the applied angle.
 
 A command that arrives during the interval ``[n-1, n]`` is thus applied over
 that whole interval: in lockstep the ECU's answer to ``x[n-1]`` arrives
@@ -48,6 +53,7 @@ import can
 import numpy as np
 from cantools.database.can import Database
 
+from hil.can import e2e
 from hil.can.codec import cycle_time_s, quantization_step
 from hil.can.enums import FailsafeReason, NodeState
 from hil.control.limits import SteeringLimits
@@ -59,7 +65,9 @@ from hil.scenario.plan import run_steps
 __all__ = ["PlantNode", "PlantStats"]
 
 _U16 = 0x10000
-_PERIODIC = ("VEHICLE_STATE", "VEHICLE_POSE", "PATH_PROGRESS")
+#: ``TRACKING_AUX.CMD_AGE`` meaning "no command" (and the saturation of larger ages).
+_CMD_NONE = 0xFFF
+_PERIODIC = ("VEHICLE_STATE", "VEHICLE_POSE", "PATH_PROGRESS", "ACTUATOR_STATE")
 
 
 @dataclass
@@ -172,6 +180,8 @@ class PlantNode(RigNode):
         self.command_rad = 0.0
         self.command_step: int | None = None
         self.command_mode: int | None = None
+        self.command_counter: int | None = None
+        self.applied_command: tuple[int, int] | None = None  # (STEP, COUNTER) of the command applied over the last step
         self._fresh = False
 
     # -- inputs ---------------------------------------------------------------------------
@@ -184,6 +194,7 @@ class PlantNode(RigNode):
         self.command_rad = delta
         self.command_step = int(values["STEP"])
         self.command_mode = int(values["MODE"])
+        self.command_counter = int(values["COUNTER"])
         self._fresh = True
 
     # -- the period -----------------------------------------------------------------------
@@ -203,7 +214,9 @@ class PlantNode(RigNode):
             if not self._fresh and self.command_step is not None:
                 self._command_holds += 1
             self._fresh = False
+            self.applied_command = None if self.command_step is None else (self.command_step, self.command_counter)
             return self.command_rad
+        self.applied_command = None
         step = self.limits.max_rate_rad_s * self.dt_s
         u = self.delta_applied_rad
         return math.copysign(max(abs(u) - step, 0.0), u)
@@ -225,10 +238,17 @@ class PlantNode(RigNode):
                 frames.append(enc.encode(name, self._periodic_values(name, n)))
         step16 = n % _U16
         frames.append(enc.encode("TRACKING_STATE", {"E_Y": _finite(x[3]), "DPSI_P": _finite(x[2]), "STEP": step16}))
-        frames.append(
-            enc.encode("TRACKING_AUX", {"RHO_REF": self.curvature_at_step(n), "V": self.speed_mps, "STEP": step16})
-        )
+        frames.append(enc.encode("TRACKING_AUX", {"RHO_REF": self.curvature_at_step(n), **self._applied_values(n),
+                                                  "STEP": step16}))
         return frames
+
+    def _applied_values(self, n: int) -> dict:
+        """Which command was applied over ``[n-1, n]``: ``CMD_COUNTER`` and ``CMD_AGE`` of ``TRACKING_AUX``."""
+        age, counter = _CMD_NONE, e2e.COUNTER_MODULO
+        if n >= 1 and self.applied_command is not None:
+            echo, counter = self.applied_command
+            age = min((n - 1 - echo) % _U16, _CMD_NONE)
+        return {"CMD_COUNTER": counter, "CMD_AGE": age}
 
     def station_m(self, n: int) -> float:
         """Station of run step ``n``, ``s = V n dt`` (m)."""
@@ -253,6 +273,8 @@ class PlantNode(RigNode):
         if name == "VEHICLE_POSE":
             x_m, y_m, _ = self.pose(n)
             return {"X": _finite(x_m), "Y": _finite(y_m)}
+        if name == "ACTUATOR_STATE":
+            return {"DELTA_APPLIED": self.delta_applied_rad, "V": self.speed_mps, "STEP": n % _U16}
         s = self.station_m(n)
         return {"PATH_DONE": int(s >= self.path.length_m), "S": s, "STEP": n % _U16}
 
