@@ -160,5 +160,5 @@ def test_bad_runs_are_refused():
 
 def test_progress_is_reported_up_to_completion():
     seen = []
-    simulate([RunSpec(get_path("single_lane_change"))], progress=seen.append)
+    simulate([RunSpec(get_path("single_lane_change"))], progress=seen.append, engine="objects")
     assert seen[0] == 0.0 and seen[-1] == 1.0 and len(seen) > 10 and seen == sorted(seen)

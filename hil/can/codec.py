@@ -25,6 +25,7 @@ from cantools.database.can import Database, Message
 
 from hil.can import e2e
 from hil.errors import DbcError
+from hil.quantize import UniformQuantizer
 
 __all__ = [
     "dbc_quantizer",
@@ -388,14 +389,6 @@ def dbc_quantizer(message: str, signal: str, *, db: Database | None = None, clip
     """
     db = load_dbc() if db is None else db
     sig = db.get_message_by_name(message).get_signal_by_name(signal)
-    scale, offset = sig.scale, sig.offset
-    lo, hi = float(sig.minimum), float(sig.maximum)
-
-    def quantize(v):
-        v = np.asarray(v, dtype=float)
-        if clip:
-            v = np.minimum(np.maximum(v, lo), hi)
-        return np.round((v - offset) / scale) * scale + offset
-
-    quantize.__doc__ = f"{message}.{signal} through the bus (scale {scale:g}, offset {offset:g})"
-    return quantize
+    # Data, not a closure: the compiled simulator kernel (hil.sim.kernel) applies the same float operations.
+    return UniformQuantizer(scale=sig.scale, offset=sig.offset, lo=float(sig.minimum), hi=float(sig.maximum),
+                            clip=clip, label=f"{message}.{signal}")

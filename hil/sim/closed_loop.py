@@ -125,6 +125,7 @@ def simulate(
     measurement_quantizer: Callable[[np.ndarray], np.ndarray] | None = None,
     command_quantizer: Callable[[np.ndarray], np.ndarray] | None = None,
     progress: ProgressFn | None = None,
+    engine: str = "auto",
 ) -> SimResult:
     """Simulate all ``runs`` at once on the step ``config.dt_s``.
 
@@ -149,8 +150,21 @@ def simulate(
         plant applies it, e.g. the DBC's scale (``hil.can.codec``), so the offline
         loop reproduces what crosses a real bus (the rig's lockstep anchor).
     progress
-        Called with the completed fraction (0..1) about 50 times.
+        Called with the completed fraction (0..1) about 50 times (the kernel: after each of up to
+        50 chunks of runs).
+    engine
+        ``"auto"`` (default): the compiled kernel (:mod:`hil.sim.kernel`, equal to
+        the objects to 1e-12) where it covers the request, else the objects;
+        ``"kernel"``: the kernel or a :class:`SimulationError`; ``"objects"``: step the objects.
     """
+    from hil.sim.kernel import dispatch
+
+    fast = dispatch(engine, runs, config=config, settle_s=settle_s, divergence_bound_m=divergence_bound_m,
+                    delay_fwd=delay_fwd, delay_back=delay_back, delay_rho=delay_rho,
+                    measurement_quantizer=measurement_quantizer,
+                    command_quantizer=command_quantizer, progress=progress)
+    if fast is not None:
+        return fast
     runs = list(runs)
     if not runs:
         raise SimulationError("no runs to simulate")
