@@ -14,6 +14,8 @@ from pathlib import Path as FsPath
 from hil.cli.progress import Progress
 from hil.errors import ConfigError
 
+_ENGINE_LABEL = {"kernel": "compiled kernel", "objects": "controller objects"}
+
 #: Paper figure numbers (trajectory, error) per path.
 FIGURES = {"single_lane_change": (12, 13), "double_lane_change": (14, 15), "elastic_band": (16, 17)}
 
@@ -27,6 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--delay-at", choices=("input", "output", "both"), default="input",
                    help="where the matrix's delay sits: ECU->plant input (Fig. 5a, default), plant->ECU, or both")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--engine", choices=("auto", "kernel", "objects"), default="auto",
+                   help="auto (default): the compiled kernel, else the controller objects; objects: force the "
+                        "objects (the ECU's code path, ~50x slower); kernel: the kernel or an error")
     p.set_defaults(func=run)
 
 
@@ -43,7 +48,7 @@ def _run_paper(args: argparse.Namespace) -> int:
 
     out = args.out or FsPath("out/paper")
     out.mkdir(parents=True, exist_ok=True)
-    matrix = run_paper_matrix(delay_at=args.delay_at, progress=Progress("simulating 30 runs"))
+    matrix = run_paper_matrix(delay_at=args.delay_at, progress=Progress("simulating 30 runs"), engine=args.engine)
     rows = matrix.rows()
     write_results_csv(rows, out / "results.csv")
     files = [out / "results.csv"]
@@ -53,7 +58,8 @@ def _run_paper(args: argparse.Namespace) -> int:
         for name in dict.fromkeys(p for p, _ in matrix.labels):
             files += plot_matrix_path(matrix, name, out, figure_numbers=FIGURES.get(name))
     print(summary_table(rows))
-    print(f"\ndelay at the plant {'input' if args.delay_at == 'input' else args.delay_at}; wrote:")
+    print(f"\ndelay at the plant {'input' if args.delay_at == 'input' else args.delay_at}; "
+          f"stepped by the {_ENGINE_LABEL[matrix.result.engine]}; wrote:")
     for f in files:
         print(f"  {f}")
     return 0
@@ -72,7 +78,8 @@ def _run_scenario(args: argparse.Namespace) -> int:
     streams = plan_streams(plan)
     for note in streams.notes(plan):
         print(f"hil sim: note: {note}", file=sys.stderr)
-    result = simulate_scenario(plan, streams=streams, progress=Progress(f"simulating {scenario.name}"))
+    result = simulate_scenario(plan, streams=streams, progress=Progress(f"simulating {scenario.name}"),
+                               engine=args.engine)
     m = result.metrics[0]
     row = {"path": spec.path.name, "controller": spec.controller,
            "delay_s": scenario.delay_fwd_s + scenario.delay_back_s, **m.as_dict()}
@@ -86,5 +93,5 @@ def _run_scenario(args: argparse.Namespace) -> int:
                                                    "delay_fwd_s": scenario.delay_fwd_s,
                                                    "delay_back_s": scenario.delay_back_s}, indent=2) + "\n")
     print(summary_table([row]))
-    print(f"\nwrote {out / 'results.csv'}, {out / 'trace.csv'}, {out / 'summary.json'}")
+    print(f"\nstepped by the {_ENGINE_LABEL[result.engine]}; wrote {out / 'results.csv'}, {out / 'trace.csv'}, {out / 'summary.json'}")
     return 0

@@ -100,6 +100,7 @@ class SimResult:
     states: np.ndarray
     n_steps: np.ndarray
     metrics: list[RunMetrics] = field(default_factory=list)
+    engine: str = "objects"  # what stepped the loop: "objects" or "kernel" (hil.sim.kernel)
 
     def trace(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(t_s, e_y_m, steer_rad)`` of run ``i`` over its own duration."""

@@ -174,7 +174,8 @@ def simulate_kernel(
         progress(1.0)
 
     e_y = states[:, :, 3]
-    result = SimResult(runs=runs, dt_s=dt, t_s=t, e_y_m=e_y, steer_rad=steer, states=states, n_steps=n_steps)
+    result = SimResult(runs=runs, dt_s=dt, t_s=t, e_y_m=e_y, steer_rad=steer, states=states, n_steps=n_steps,
+                       engine="kernel")
     result.metrics = [
         run_metrics(e_y[i, : n_steps[i]], steer[i, : n_steps[i]], dt, divergence_bound_m=divergence_bound_m)
         for i in range(n_runs)

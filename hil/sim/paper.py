@@ -96,11 +96,12 @@ def run_paper_matrix(
     delay_at: str = "input",
     config: ControllerConfig = ControllerConfig(),
     progress: ProgressFn | None = None,
+    engine: str = "auto",
     **matrix_kw,
 ) -> PaperMatrix:
-    """Simulate the whole matrix in one batch."""
+    """Simulate the whole matrix in one batch (``engine`` as in :func:`~hil.sim.closed_loop.simulate`)."""
     triples = paper_runs(delay_at=delay_at, **matrix_kw)
-    result = simulate([t[2] for t in triples], config=config, progress=progress)
+    result = simulate([t[2] for t in triples], config=config, progress=progress, engine=engine)
     return PaperMatrix(labels=[(t[0], t[1]) for t in triples], result=result, delay_at=delay_at)
 
 
