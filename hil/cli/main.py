@@ -17,7 +17,7 @@ from hil import __version__
 from hil.errors import HilError
 
 #: Subcommand modules under ``hil.cli``, in the order ``hil --help`` lists them.
-COMMANDS: tuple[str, ...] = ("sim", "design", "run", "plant", "ecu", "gateway", "log", "decode", "export", "replay",
+COMMANDS: tuple[str, ...] = ("sim", "sweep", "design", "run", "plant", "ecu", "gateway", "log", "decode", "export", "replay",
                              "doctor", "report", "check", "resim")
 
 

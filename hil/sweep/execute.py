@@ -1,0 +1,119 @@
+"""Running a sweep's chunks: in this process, on the local cores, or on a Dask cluster.
+
+A *chunk* is a list of runs ``(index, axis values, scenario dict)``; a worker
+validates each scenario again (it may be another machine), groups the runs
+that share a controller configuration and run-out into one
+:func:`hil.sim.closed_loop.simulate` call (the compiled kernel), and returns one
+row per run: the run index, every axis value, the run's identity and every
+metric of :class:`hil.sim.metrics.RunMetrics`. Chunks are independent and
+deterministic, so any executor gives the same rows, and a chunk lost with its
+worker is simply computed again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+from hil.errors import ConfigError
+
+__all__ = ["scenario_inputs", "run_chunk", "run_local", "run_dask", "Chunk"]
+
+#: ``(chunk id, [(run index, axis values, scenario dict), ...])``
+Chunk = tuple[int, list[tuple[int, tuple, dict]]]
+ChunkFn = Callable[..., list[dict]]
+
+_PATHS: dict[str, object] = {}
+
+
+def scenario_inputs(d: dict):
+    """Validate one scenario dict and return what the simulator needs: ``(RunSpec, ControllerConfig, settle_s)``.
+
+    Paths are built once per distinct ``[path]`` table per process.
+    """
+    from hil.delay import ConstantDelay
+    from hil.scenario import parse_scenario
+
+    scenario = parse_scenario(d)
+    key = json.dumps(scenario.path_spec, sort_keys=True, default=str)
+    if key not in _PATHS:
+        _PATHS[key] = scenario.build_path()
+    spec = scenario.run_spec(_PATHS[key])
+    config = scenario.controller_config()
+    for what, delay_s in (("ECU->plant delay", spec.delay_fwd_s), ("plant->ECU delay", spec.delay_back_s)):
+        ConstantDelay(delay_s, config.dt_s, what)  # a whole number of controller steps
+    return spec, config, scenario.settle_s
+
+
+def run_chunk(chunk_id: int, items: list[tuple[int, tuple, dict]], axis_keys: tuple[str, ...],
+              engine: str = "auto") -> list[dict]:
+    """Simulate one chunk; one row per run, in the chunk's order."""
+    from hil.sim.closed_loop import simulate
+
+    inputs = [scenario_inputs(d) for _, _, d in items]
+    groups: dict[tuple, list[int]] = {}
+    for j, (_, config, settle) in enumerate(inputs):
+        groups.setdefault((config, settle), []).append(j)
+    rows: list[dict | None] = [None] * len(items)
+    for (config, settle), members in groups.items():
+        result = simulate([inputs[j][0] for j in members], config=config, settle_s=settle, engine=engine)
+        for j, m in zip(members, result.metrics):
+            index, values, _ = items[j]
+            spec = inputs[j][0]
+            rows[j] = {"run": index, **dict(zip(axis_keys, values)), "path": spec.path.name,
+                       "controller": spec.controller, "delay_fwd_s": spec.delay_fwd_s,
+                       "delay_back_s": spec.delay_back_s, "speed_mps": spec.speed_mps, **m.as_dict()}
+    return rows  # type: ignore[return-value]
+
+
+def run_inline(chunks: Iterable[Chunk], axis_keys, engine: str, chunk_fn: ChunkFn = run_chunk
+               ) -> Iterator[tuple[int, list[dict]]]:
+    for cid, items in chunks:
+        yield cid, chunk_fn(cid, items, axis_keys, engine)
+
+
+def run_local(chunks: list[Chunk], axis_keys, engine: str, *, workers: int | None = None,
+              chunk_fn: ChunkFn = run_chunk) -> Iterator[tuple[int, list[dict]]]:
+    """Yield ``(chunk id, rows)`` as chunks finish, on ``workers`` local processes (default: every core)."""
+    workers = workers or os.cpu_count() or 1
+    if workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {workers}")
+    if workers == 1 or len(chunks) <= 1:
+        yield from run_inline(chunks, axis_keys, engine, chunk_fn)
+        return
+    with ProcessPoolExecutor(max_workers=min(workers, len(chunks))) as pool:
+        pending = {pool.submit(chunk_fn, cid, items, axis_keys, engine): cid for cid, items in chunks}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                yield pending.pop(fut), fut.result()
+
+
+def run_dask(chunks: list[Chunk], axis_keys, engine: str, *, scheduler: str, digest: str = "",
+             chunk_fn: ChunkFn = run_chunk, client=None) -> Iterator[tuple[int, list[dict]]]:
+    """Yield ``(chunk id, rows)`` as a Dask cluster at ``scheduler`` (``tcp://host:8786``) finishes them.
+
+    The same chunks as :func:`run_local`, one task each. Dask reschedules the
+    task of a worker that dies on another worker (up to
+    ``distributed.scheduler.allowed-failures`` times), so no chunk is lost.
+    """
+    try:
+        import distributed
+    except ImportError:
+        raise ConfigError("--scheduler needs dask.distributed: pip install 'hil[sweep]'") from None
+    own = client is None
+    if own:
+        try:
+            client = distributed.Client(scheduler, timeout="20s")
+        except (OSError, TimeoutError) as exc:
+            raise ConfigError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+    try:
+        futures = {client.submit(chunk_fn, cid, items, axis_keys, engine, key=f"hil-sweep-{digest[:12]}-{cid}",
+                                 pure=False): cid for cid, items in chunks}
+        for fut in distributed.as_completed(list(futures)):
+            yield futures[fut], fut.result()
+    finally:
+        if own:
+            client.close()
