@@ -144,13 +144,14 @@ def simulate_kernel(
             rho_cache[key] = np.ascontiguousarray(r.path.curvature_at(v * t), dtype=float)
         if v not in plant_cache:
             plant_cache[v] = kp.pack_lti4(PathTrackingModel.at_speed(v, config.params).discretize(dt))
-        ckey = (r.controller, v, int(known[i]) if r.controller == "smith" else 0)
+        ckey = (r.controller, v)
         if ckey not in ctrl_cache:
-            obj = make_controller(r.controller, speed_mps=v, config=config, known_delay_steps=ckey[2])
+            obj = make_controller(r.controller, speed_mps=v, config=config)
             ctrl_cache[ckey] = kp.pack_controller(r.controller, obj)
         rec = recs[i]
         rec.plant = plant_cache[v]
         rec.ctrl = ctrl_cache[ckey]
+        rec.ctrl.smith_steps = int(known[i])  # the one per-run number of a controller: what Smith is told
         rec.rho = rho_cache[key].ctypes.data
         rec.fwd, rec.fwd_stride, rec.fwd_max = fwd_tab[i].ctypes.data, fwd_stride, fwd.max_steps
         rec.back, rec.back_stride, rec.back_max = back_tab[i].ctypes.data, back_stride, back.max_steps

@@ -1,7 +1,7 @@
 """Running a sweep's chunks: in this process, on the local cores, or on a Dask cluster.
 
-A *chunk* is a list of runs ``(index, axis values, scenario dict)``; a worker
-validates each scenario again (it may be another machine), groups the runs
+A *chunk* is a list of runs ``(index, axis values, validated Scenario)``; a worker
+groups the runs
 that share a controller configuration and run-out into one
 :func:`hil.sim.closed_loop.simulate` call (the compiled kernel), and returns one
 row per run: the run index, every axis value, the run's identity and every
@@ -19,40 +19,48 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from hil.errors import ConfigError
 
-__all__ = ["scenario_inputs", "run_chunk", "run_local", "run_dask", "Chunk"]
+__all__ = ["validate_scenario", "scenario_inputs", "run_chunk", "run_local", "run_dask", "Chunk"]
 
-#: ``(chunk id, [(run index, axis values, scenario dict), ...])``
-Chunk = tuple[int, list[tuple[int, tuple, dict]]]
+#: ``(chunk id, [(run index, axis values, validated Scenario), ...])``
+Chunk = tuple[int, list[tuple[int, tuple, object]]]
 ChunkFn = Callable[..., list[dict]]
 
 _PATHS: dict[str, object] = {}
 
 
-def scenario_inputs(d: dict):
-    """Validate one scenario dict and return what the simulator needs: ``(RunSpec, ControllerConfig, settle_s)``.
-
-    Paths are built once per distinct ``[path]`` table per process.
-    """
-    from hil.delay import ConstantDelay
-    from hil.scenario import parse_scenario
-
-    scenario = parse_scenario(d)
+def _path(scenario):
     key = json.dumps(scenario.path_spec, sort_keys=True, default=str)
     if key not in _PATHS:
         _PATHS[key] = scenario.build_path()
-    spec = scenario.run_spec(_PATHS[key])
-    config = scenario.controller_config()
+    return _PATHS[key]
+
+
+def validate_scenario(d: dict):
+    """One run's scenario through the scenario validator and the simulator's own checks; the :class:`Scenario`.
+
+    Paths are built once per distinct ``[path]`` table per process.
+    """
+    from hil.delay import delay_to_steps
+    from hil.scenario import parse_scenario
+
+    scenario = parse_scenario(d)
+    spec = scenario.run_spec(_path(scenario))  # controller, delays, speed
     for what, delay_s in (("ECU->plant delay", spec.delay_fwd_s), ("plant->ECU delay", spec.delay_back_s)):
-        ConstantDelay(delay_s, config.dt_s, what)  # a whole number of controller steps
-    return spec, config, scenario.settle_s
+        delay_to_steps(delay_s, scenario.dt_s, what)  # a whole number of controller steps
+    return scenario
 
 
-def run_chunk(chunk_id: int, items: list[tuple[int, tuple, dict]], axis_keys: tuple[str, ...],
+def scenario_inputs(scenario):
+    """What the simulator needs for one validated scenario: ``(RunSpec, ControllerConfig, settle_s)``."""
+    return scenario.run_spec(_path(scenario)), scenario.controller_config(), scenario.settle_s
+
+
+def run_chunk(chunk_id: int, items: list[tuple[int, tuple, object]], axis_keys: tuple[str, ...],
               engine: str = "auto") -> list[dict]:
-    """Simulate one chunk; one row per run, in the chunk's order."""
+    """Simulate one chunk of ``(run index, axis values, validated Scenario)``; one row per run, in order."""
     from hil.sim.closed_loop import simulate
 
-    inputs = [scenario_inputs(d) for _, _, d in items]
+    inputs = [scenario_inputs(sc) for _, _, sc in items]
     groups: dict[tuple, list[int]] = {}
     for j, (_, config, settle) in enumerate(inputs):
         groups.setdefault((config, settle), []).append(j)

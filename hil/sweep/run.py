@@ -21,11 +21,11 @@ class SweepOutcome:
     chunks_resumed: int  # found on disk and skipped
 
 
-def plan_chunks(spec: SweepSpec, values: list[tuple]) -> list[tuple[int, list[tuple[int, tuple, dict]]]]:
-    """The sweep's runs cut into chunks of ``spec.chunk_runs`` in run order (chunk ids are stable)."""
+def plan_chunks(spec: SweepSpec, runs: list[tuple]) -> list[tuple[int, list[tuple[int, tuple, object]]]]:
+    """The validated runs ``[(values, Scenario)]`` cut into chunks of ``spec.chunk_runs`` in run order."""
     n = spec.chunk_runs
-    return [(cid, [(i, values[i], spec.scenario_dict(values[i])) for i in range(start, min(start + n, len(values)))])
-            for cid, start in enumerate(range(0, len(values), n))]
+    return [(cid, [(i, *runs[i]) for i in range(start, min(start + n, len(runs)))])
+            for cid, start in enumerate(range(0, len(runs), n))]
 
 
 def run_sweep(
@@ -45,14 +45,14 @@ def run_sweep(
     With ``scheduler`` (or a ``client``) the chunks go to a Dask cluster, else to
     ``workers`` local processes.
     """
-    values = check_runnable(spec)  # every run validated before anything runs
-    chunks = plan_chunks(spec, values)
-    store = SweepStore(out, digest=spec.digest, n_runs=len(values), n_chunks=len(chunks), fmt=fmt)
+    runs = check_runnable(spec)  # every run validated before anything runs
+    chunks = plan_chunks(spec, runs)
+    store = SweepStore(out, digest=spec.digest, n_runs=len(runs), n_chunks=len(chunks), fmt=fmt)
     done = store.done_chunks()
     todo = [c for c in chunks if c[0] not in done]
     finished = sum(len(items) for cid, items in chunks if cid in done)
     if progress:
-        progress(finished, len(values))
+        progress(finished, len(runs))
     if scheduler or client is not None:
         results = run_dask(todo, spec.axis_keys, spec.engine, scheduler=scheduler, digest=spec.digest,
                            chunk_fn=chunk_fn, client=client)
@@ -62,6 +62,6 @@ def run_sweep(
         store.write_chunk(cid, rows)
         finished += len(rows)
         if progress:
-            progress(finished, len(values))
+            progress(finished, len(runs))
     rows = store.finish(len(chunks))
     return SweepOutcome(rows, store.results_file, len(chunks), len(done))

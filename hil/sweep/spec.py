@@ -321,28 +321,20 @@ def _label(keys: tuple[str, ...], values: tuple) -> str:
     return ", ".join(f"{k}={v!r}" for k, v in zip(keys, values))
 
 
-def check_runnable(spec: SweepSpec, values: list[tuple] | None = None) -> list[tuple]:
+def check_runnable(spec: SweepSpec, values: list[tuple] | None = None) -> list:
     """Validate every run's scenario with the scenario validator and the simulator's checks.
 
-    Returns the axis values of every run. Raises one :class:`ConfigError` naming
-    the first run that fails and why.
+    Returns ``[(axis values, Scenario), ...]`` in run order. Raises one
+    :class:`ConfigError` naming the first run that fails and why.
     """
-    from hil.sweep.execute import scenario_inputs
+    from hil.sweep.execute import validate_scenario
 
     values = spec.values() if values is None else values
     where = spec.source or spec.name
-    seen: dict[str, str | None] = {}
+    out = []
     for i, v in enumerate(values):
-        d = spec.scenario_dict(v)
-        # Runs that differ only in keys the validator treats alike fail alike: check each distinct
-        # scenario once (the path is built once per distinct [path] table inside scenario_inputs).
-        ident = json.dumps(d, sort_keys=True, default=str)
-        if ident not in seen:
-            try:
-                scenario_inputs(d)
-                seen[ident] = None
-            except HilError as exc:
-                seen[ident] = str(exc)
-        if seen[ident] is not None:
-            raise ConfigError(f"{where}: run {i} ({_label(spec.axis_keys, v)}): {seen[ident]}")
-    return values
+        try:
+            out.append((v, validate_scenario(spec.scenario_dict(v))))
+        except HilError as exc:
+            raise ConfigError(f"{where}: run {i} ({_label(spec.axis_keys, v)}): {exc}") from None
+    return out
