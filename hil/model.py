@@ -26,7 +26,6 @@ import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
-from scipy.linalg import expm
 
 from hil.errors import ModelError
 
@@ -185,6 +184,8 @@ class PathTrackingModel:
         big = np.zeros((n + 3, n + 3))
         big[:n, :n] = self.a
         big[:n, n:] = b
+        from scipy.linalg import expm  # here, not at import: `hil --help` and the CLI's parsers need no scipy
+
         phi = expm(big * dt)
         return DiscreteModel(
             continuous=self, dt_s=dt, a_d=phi[:n, :n], b_u_d=phi[:n, n], b_rho_d=phi[:n, n + 1], b_mz_d=phi[:n, n + 2]

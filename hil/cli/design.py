@@ -12,29 +12,30 @@ import argparse
 import math
 from pathlib import Path
 
-import numpy as np
-
-from hil.control import param_space as ps
-from hil.control.gains import GainSchedule, default_schedule
 from hil.errors import ConfigError
-from hil.model import TABLE1, PathTrackingModel
+
+# numpy, scipy (param_space) and the model are imported where a design is computed, not for `hil --help`.
 
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    spec = ps.DesignSpec()
     p = subparsers.add_parser("design", help="parameter-space PID design and plots (Figs. 10-11)", description=__doc__)
-    p.add_argument("--speed", type=float, default=spec.design_speed_mps, help="design speed V in m/s (default %(default)s)")
+    p.add_argument("--speed", type=float, default=None, help="design speed V in m/s (default: the design speed of DesignSpec)")
     p.add_argument("--out", type=Path, default=Path("out/design"), help="directory for the PNG plots (default %(default)s)")
     p.set_defaults(func=run)
 
 
-def _fmt_poles(poles: np.ndarray) -> str:
+def _fmt_poles(poles) -> str:
     return ", ".join(f"{p.real:.3f}{p.imag:+.3f}j" if abs(p.imag) > 1e-9 else f"{p.real:.3f}" for p in poles)
 
 
-def schedule_rows(schedule: GainSchedule, spec: ps.DesignSpec) -> list[dict[str, float]]:
+def schedule_rows(schedule, spec) -> list[dict[str, float]]:
     """One row per scheduled speed: gains, sigma used, slowest pole, min damping, crossover, PM, DM."""
+    import numpy as np
+
+    from hil.control import param_space as ps
+    from hil.model import PathTrackingModel
+
     rows = []
     for v, scale in zip(schedule.speeds_mps, schedule.sigma_scale):
         model = PathTrackingModel.at_speed(v)
@@ -52,7 +53,13 @@ def schedule_rows(schedule: GainSchedule, spec: ps.DesignSpec) -> list[dict[str,
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.control import param_space as ps
+    from hil.control.gains import default_schedule
+    from hil.model import TABLE1, PathTrackingModel
+
     spec = ps.DesignSpec()
+    if args.speed is None:
+        args.speed = spec.design_speed_mps
     if not math.isfinite(args.speed) or args.speed <= 0:
         raise ConfigError(f"--speed must be a finite positive number in m/s, got {args.speed!r}")
     model = PathTrackingModel.at_speed(args.speed, TABLE1)
@@ -90,6 +97,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _plot(model, spec, choice, poles, poles_f, rows, out: Path) -> list[Path]:
+    import numpy as np
+
+    from hil.control import param_space as ps
     import matplotlib
 
     matplotlib.use("Agg")

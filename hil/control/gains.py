@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.control.param_space import DesignSpec, PidGains, choose_gains_relaxed
+from hil.control.d_region import DesignSpec, PidGains
 from hil.errors import ConfigError
 from hil.model import TABLE1, PathTrackingModel, VehicleParams
 
@@ -101,6 +101,8 @@ class GainSchedule:
 
 def design_schedule(params: VehicleParams = TABLE1, spec: DesignSpec | None = None) -> GainSchedule:
     """Run the parameter-space design (:func:`choose_gains_relaxed`) at each of ``spec.speeds_mps``."""
+    from hil.control.param_space import choose_gains_relaxed
+
     spec = DesignSpec() if spec is None else spec
     choices = [choose_gains_relaxed(PathTrackingModel.at_speed(v, params), spec) for v in spec.speeds_mps]
     return GainSchedule(
@@ -114,5 +116,14 @@ def design_schedule(params: VehicleParams = TABLE1, spec: DesignSpec | None = No
 
 @functools.lru_cache(maxsize=1)
 def default_schedule() -> GainSchedule:
-    """The schedule for Table 1 and the default :class:`DesignSpec` (computed once, ~0.15 s)."""
+    """The schedule for Table 1 and the default :class:`DesignSpec`.
+
+    Read from :mod:`hil.control.design_cache` (checked against the live design by a test),
+    else computed once (~0.15 s plus scipy.optimize's import).
+    """
+    from hil.control.design_cache import GAIN_SCHEDULES, schedule_key
+
+    cached = GAIN_SCHEDULES.get(schedule_key(TABLE1, DesignSpec()))
+    if cached is not None:
+        return GainSchedule.from_dict(cached)
     return design_schedule(TABLE1, DesignSpec())

@@ -22,11 +22,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from hil.errors import ConfigError
 
-__all__ = ["ButterworthSpec", "QFilter", "TABLE2"]
+__all__ = ["ButterworthSpec", "QFilter", "TABLE2", "discretize_q"]
 
 #: Largest accepted ``W_c dt`` (rad): the cut-off must lie at or below half the Nyquist frequency.
 MAX_CUTOFF_FRACTION_OF_NYQUIST = 0.5
@@ -77,6 +76,8 @@ class ButterworthSpec:
 
     def continuous(self) -> tuple[np.ndarray, np.ndarray]:
         """Normalized Butterworth ``Q(s)`` of order N at W_c as ``(num, den)`` (Eq. 8 for N = 2)."""
+        from scipy import signal
+
         z, p, k = signal.buttap(self.order())
         wc = self.cutoff_rad_s()
         num, den = signal.zpk2tf(z, p * wc, k * wc ** len(p))
@@ -85,6 +86,31 @@ class ButterworthSpec:
 
 TABLE2 = ButterworthSpec()
 """The specification of the paper's Table 2."""
+
+
+def discretize_q(spec: ButterworthSpec, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(b, a)`` of the ZOH discretization of ``spec``'s ``Q(s)`` at ``dt_s``, DC gain exactly 1 (computed live)."""
+    from scipy import signal
+
+    num, den = spec.continuous()
+    numd, dend, _ = signal.cont2discrete((num, den), dt_s, method="zoh")
+    numd = np.ravel(numd)
+    b = numd / dend[0]
+    a = dend / dend[0]
+    order = len(a) - 1
+    b = np.concatenate([np.zeros(order + 1 - len(b)), b])
+    b = b * (a.sum() / b.sum())  # exact unity DC gain, removing rounding in cont2discrete
+    return b, a
+
+
+def _coefficients(spec: ButterworthSpec, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`discretize_q`, from :mod:`hil.control.design_cache` where it holds this exact case."""
+    from hil.control.design_cache import Q_FILTERS, q_filter_key
+
+    cached = Q_FILTERS.get(q_filter_key(spec, dt_s))
+    if cached is not None:
+        return np.array(cached[0]), np.array(cached[1])
+    return discretize_q(spec, dt_s)
 
 
 class QFilter:
@@ -117,14 +143,8 @@ class QFilter:
         self.spec = spec
         self.dt_s = float(dt_s)
         self.cutoff_rad_s = wc
-        num, den = spec.continuous()
-        numd, dend, _ = signal.cont2discrete((num, den), dt_s, method="zoh")
-        numd = np.ravel(numd)
-        b = numd / dend[0]
-        a = dend / dend[0]
+        b, a = _coefficients(spec, dt_s)
         self.order = len(a) - 1
-        b = np.concatenate([np.zeros(self.order + 1 - len(b)), b])
-        b = b * (a.sum() / b.sum())  # exact unity DC gain, removing rounding in cont2discrete
         self.b = b
         self.a = a
         self.batch_shape = tuple(batch_shape)

@@ -9,11 +9,25 @@
 See ``docs/realtime.md``.
 """
 
-from hil.rt.clock import MAX_SPIN_S, RECOMMENDED_SPIN_S, Clock, MonotonicClock, SimulatedClock, seconds_to_ns
-from hil.rt.loop import PeriodicLoop
-from hil.rt.probe import CyclictestReport, HostTimingReport, probe_host, run_cyclictest
-from hil.rt.setup import RealtimeReport, configure_realtime
-from hil.rt.stats import CycleRecorder, Distribution, LoopStats
+import importlib
+
+#: Re-exported name -> submodule. Imported on first use (PEP 562), so that a process needing only
+#: :mod:`hil.rt.clock` (``hil --help`` builds every parser) does not import numpy with :mod:`hil.rt.stats`.
+_EXPORTS = {
+    **dict.fromkeys(("MAX_SPIN_S", "RECOMMENDED_SPIN_S", "Clock", "MonotonicClock", "SimulatedClock",
+                     "seconds_to_ns"), "clock"),
+    "PeriodicLoop": "loop",
+    **dict.fromkeys(("CyclictestReport", "HostTimingReport", "probe_host", "run_cyclictest"), "probe"),
+    **dict.fromkeys(("RealtimeReport", "configure_realtime"), "setup"),
+    **dict.fromkeys(("CycleRecorder", "Distribution", "LoopStats"), "stats"),
+}
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"hil.rt.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'hil.rt' has no attribute {name!r}")
+
 
 __all__ = [
     "MAX_SPIN_S", "RECOMMENDED_SPIN_S", "Clock", "MonotonicClock", "SimulatedClock", "seconds_to_ns",
