@@ -1,24 +1,36 @@
-"""Benchmark: the paper matrix batched vs. a one-run-at-a-time per-step loop, side by side.
+"""Benchmark: the simulator's engines and the commands' start-up, side by side in one run.
 
-    python3 benchmarks/bench_sim.py [--repeat 3] [--json out/bench_sim.json]
+    python3 benchmarks/bench_sim.py [--repeat 5] [--skip-per-step] [--json out/bench_sim.json]
 
-Both run the same closed loop (same controller and plant objects, 1 kHz):
+All on the paper matrix (30 runs, 445,960 steps at 1 kHz) unless said:
 
-* ``batched``: :func:`hil.sim.paper.run_paper_matrix` — all 30 runs in one
-  :func:`hil.sim.closed_loop.simulate` call, vectorized across runs;
-* ``per-step``: a plain Python loop over runs and steps, one scalar controller
-  and plant per run, as the ECU and plant processes step them.
+* ``kernel``: :func:`hil.sim.closed_loop.simulate` on the compiled kernel (whole call:
+  packing, C loop, metrics) and the C loop alone (``c_s``);
+* ``objects``: the same call stepping the batched controller objects (``engine="objects"``);
+* ``per-step``: a plain Python loop over runs and steps, one scalar controller and plant per
+  run, as the ECU and plant processes step them;
+* ``C reference``: the plainest single-threaded C loop of one controller (benchmarks/c_reference.c,
+  compiled here with the kernel's flags) against the kernel's C loop on the same 200 runs of the
+  SLC, modified CDOB + PID, 0.1 s input delay;
+* the kernel's first-run build (``cc`` into a fresh cache) and the commands' wall time in fresh
+  processes: ``hil --help``, ``hil sim --paper --no-plots``, ``hil sim --paper``.
 
-Reports wall time and steps/s of each and their ratio. Goals (issue 2): the
-batched matrix under 1 s, and at least 20x the per-step loop's steps/s.
+Goals (issue 10): ``hil sim --paper --no-plots`` <= 0.5 s and >= 20x the per-step loop; with
+figures <= 2 s; kernel >= 20 M plant steps/s on one core; ``hil --help`` <= 0.3 s.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import math
+import os
 import platform
+import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,7 +39,13 @@ import numpy as np
 from hil.control.factory import ControllerConfig, make_controller
 from hil.delay import DelayLine, delay_to_steps
 from hil.model import PathTrackingModel
-from hil.sim.paper import paper_runs, run_paper_matrix
+from hil.paths import get_path
+from hil.sim import kernel_lib
+from hil.sim.closed_loop import RunSpec, simulate
+from hil.sim.kernel import simulate_kernel
+from hil.sim.paper import paper_runs
+
+HERE = Path(__file__).resolve().parent
 
 
 def per_step_loop(specs, config: ControllerConfig, settle_s: float = 3.0) -> int:
@@ -51,47 +69,124 @@ def per_step_loop(specs, config: ControllerConfig, settle_s: float = 3.0) -> int
     return total
 
 
+def c_reference(n_runs: int = 200, repeat: int = 5) -> dict:
+    """The kernel's C loop and the plain C reference on the same runs, best of ``repeat`` each."""
+    lib_path = Path(tempfile.mkdtemp()) / "c_reference.so"
+    subprocess.run(["cc", *kernel_lib.COMPILE_FLAGS, "-shared", "-fPIC", str(HERE / "c_reference.c"), "-o",
+                    str(lib_path)], check=True)
+    ref = ctypes.CDLL(str(lib_path))
+    ref.ref_run.restype = ctypes.c_double
+    ref.ref_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p]
+    spec = RunSpec(get_path("single_lane_change"), "cdob_pid", 0.1, 0.0)
+    config = ControllerConfig()
+    one = simulate_kernel([spec], config=config)
+    n = one.e_y_m.shape[1]
+    ctrl = make_controller("cdob_pid", speed_mps=10.0, config=config)
+    plant = PathTrackingModel.at_speed(10.0).discretize(config.dt_s)
+    pid, m, q = ctrl.feedback, ctrl.model, ctrl.q_filter
+    p = np.concatenate([plant.a_d.ravel(), plant.b_u_d, plant.b_rho_d, m.a_d.ravel(), m.b_u_d, m.b_rho_d,
+                        [float(pid.kp), pid._ki_dt, float(pid._kd_gain), pid._d_pole, pid.limits.max_angle_rad,
+                         pid.limits.max_rate_rad_s * pid.dt_s], q.b, q.a])
+    rho = np.ascontiguousarray(spec.path.curvature_at(10.0 * config.dt_s * np.arange(n)))
+    e_y = np.empty(n)
+    ref_times, kernel_times = [], []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(n_runs):
+            ref.ref_run(p.ctypes.data, rho.ctypes.data, n, 100, e_y.ctypes.data)
+        ref_times.append(time.perf_counter() - t0)
+        tim: dict = {}
+        simulate_kernel([spec] * n_runs, config=config, timings=tim)
+        kernel_times.append(tim["c_s"])
+    steps = n_runs * n
+    return {
+        "steps": steps,
+        "reference_steps_per_s": steps / min(ref_times),
+        "kernel_steps_per_s": steps / min(kernel_times),
+        "kernel_over_reference": min(ref_times) / min(kernel_times),
+        "reference_vs_kernel_max_abs_e_y_m": float(np.abs(e_y - one.e_y_m[0]).max()),
+    }
+
+
+def wall(cmd: list[str], repeat: int) -> dict:
+    """Wall time of a fresh process running ``cmd`` (start-up included): best and median of ``repeat``."""
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        times.append(time.perf_counter() - t0)
+    return {"best_s": min(times), "median_s": statistics.median(times), "all_s": times}
+
+
+def first_build_s() -> float:
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        err = kernel_lib._build(Path(d) / "k.so", kernel_lib._source_hash())
+        if err:
+            raise SystemExit(f"kernel build failed: {err}")
+        return time.perf_counter() - t0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--repeat", type=int, default=3, help="batched repetitions (best is reported)")
+    ap.add_argument("--repeat", type=int, default=5, help="repetitions (best is reported)")
+    ap.add_argument("--skip-per-step", action="store_true", help="skip the ~11 s plain per-step loop")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
     args = ap.parse_args()
 
     config = ControllerConfig()
-    config.schedule()  # design the gains once, outside the timed region
     specs = [t[2] for t in paper_runs()]
-    run_paper_matrix()  # warm-up: imports, path construction caches
-
-    batched = []
+    simulate(specs, engine="kernel")  # warm-up: loads the kernel, builds the paths
+    fig: dict = {"runs": len(specs), "python": platform.python_version(), "numpy": np.__version__,
+                 "machine": platform.machine(), "load_avg_1m": os.getloadavg()[0]}
+    kern, kern_c = [], []
     for _ in range(args.repeat):
+        tim: dict = {}
         t0 = time.perf_counter()
-        matrix = run_paper_matrix()
-        batched.append(time.perf_counter() - t0)
-    steps = int(matrix.result.n_steps.sum())
+        res = simulate_kernel(specs, config=config, timings=tim)
+        kern.append(time.perf_counter() - t0)
+        kern_c.append(tim["c_s"])
+    steps = int(res.n_steps.sum())
+    computed = res.e_y_m.size  # every run is stepped to the longest run's length
     t0 = time.perf_counter()
-    loop_steps = per_step_loop(specs, config)
-    loop_s = time.perf_counter() - t0
-    assert loop_steps == steps, (loop_steps, steps)
+    simulate(specs, engine="objects")
+    objects_s = time.perf_counter() - t0
+    fig.update(steps_total=steps, kernel_wall_s=min(kern), kernel_steps_per_s=steps / min(kern),
+               kernel_c_s=min(kern_c), kernel_c_steps_per_s=computed / min(kern_c),
+               objects_wall_s=objects_s, objects_steps_per_s=steps / objects_s,
+               kernel_over_objects=objects_s / min(kern))
+    if not args.skip_per_step:
+        t0 = time.perf_counter()
+        assert per_step_loop(specs, config) == steps
+        fig["per_step_wall_s"] = time.perf_counter() - t0
+        fig["per_step_steps_per_s"] = steps / fig["per_step_wall_s"]
+        fig["kernel_over_per_step"] = fig["per_step_wall_s"] / min(kern)
+    fig["c_reference"] = c_reference(repeat=args.repeat)
+    fig["kernel_first_build_s"] = first_build_s()
+    hil = [sys.executable, "-m", "hil.cli.main"]
+    with tempfile.TemporaryDirectory() as d:
+        fig["cli_help"] = wall(hil + ["--help"], args.repeat)
+        fig["cli_paper_no_plots"] = wall(hil + ["sim", "--paper", "--no-plots", "--out", d], args.repeat)
+        fig["cli_paper_plots"] = wall(hil + ["sim", "--paper", "--out", d], max(1, args.repeat // 2))
+    if "per_step_wall_s" in fig:
+        fig["paper_no_plots_cli_over_per_step"] = fig["per_step_wall_s"] / fig["cli_paper_no_plots"]["best_s"]
 
-    best = min(batched)
-    fig = {
-        "runs": len(specs),
-        "steps_total": steps,
-        "batched_wall_s_best": best,
-        "batched_wall_s_all": batched,
-        "batched_steps_per_s": steps / best,
-        "per_step_wall_s": loop_s,
-        "per_step_steps_per_s": steps / loop_s,
-        "speedup": loop_s / best,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "machine": platform.machine(),
-    }
-    print(f"paper matrix: {len(specs)} runs, {steps} steps at 1 kHz")
-    print(f"  batched : {best:7.3f} s  ({fig['batched_steps_per_s']:,.0f} steps/s; runs {', '.join(f'{b:.3f}' for b in batched)})")
-    print(f"  per-step: {loop_s:7.3f} s  ({fig['per_step_steps_per_s']:,.0f} steps/s)")
-    print(f"  speed-up: {fig['speedup']:.1f}x   goals: batched < 1 s -> {'met' if best < 1 else 'MISSED'}, "
-          f">= 20x -> {'met' if fig['speedup'] >= 20 else 'MISSED'}")
+    c = fig["c_reference"]
+    print(f"paper matrix: {len(specs)} runs, {steps:,} steps at 1 kHz (load average {fig['load_avg_1m']:.1f})")
+    print(f"  kernel   : {min(kern):7.3f} s  ({fig['kernel_steps_per_s'] / 1e6:.1f} M steps/s whole call; "
+          f"C loop {fig['kernel_c_steps_per_s'] / 1e6:.1f} M steps/s)")
+    print(f"  objects  : {objects_s:7.3f} s  ({fig['objects_steps_per_s']:,.0f} steps/s)  kernel {fig['kernel_over_objects']:.0f}x")
+    if "per_step_wall_s" in fig:
+        print(f"  per-step : {fig['per_step_wall_s']:7.3f} s  ({fig['per_step_steps_per_s']:,.0f} steps/s)  "
+              f"kernel {fig['kernel_over_per_step']:.0f}x; `hil sim --paper --no-plots` "
+              f"{fig['paper_no_plots_cli_over_per_step']:.1f}x")
+    print(f"  C reference (SLC, CDOB+PID, 0.1 s, {c['steps']:,} steps): {c['reference_steps_per_s'] / 1e6:.1f} M steps/s; "
+          f"kernel {c['kernel_steps_per_s'] / 1e6:.1f} M steps/s = {c['kernel_over_reference']:.2f}x the reference "
+          f"(traces agree to {c['reference_vs_kernel_max_abs_e_y_m']:.1g} m)")
+    print(f"  kernel first build: {fig['kernel_first_build_s']:.2f} s")
+    for key, label in (("cli_help", "hil --help"), ("cli_paper_no_plots", "hil sim --paper --no-plots"),
+                       ("cli_paper_plots", "hil sim --paper")):
+        print(f"  {label:<28}: best {fig[key]['best_s']:.2f} s, median {fig[key]['median_s']:.2f} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(fig, indent=2) + "\n")

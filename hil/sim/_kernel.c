@@ -17,7 +17,7 @@
  *   x      = A x + B_u u_p + B_rho rho[k] + sum_e B_e w_e[k]   the plant (Eq. 5, ZOH)
  *
  * Adding a controller: one enum value, one *_update function, one case in
- * ctrl_update (and its parameters in hil_ctrl, filled by hil/sim/kernel_pack.py).
+ * ctrl_update and in run_one (and its parameters in hil_ctrl, filled by hil/sim/kernel_pack.py).
  * Adding a plant input: a column in hil_lti4.b_extra and a per-step profile in
  * hil_run.extra (the packer fills both); nothing else changes.
  */
@@ -82,9 +82,9 @@ typedef struct {
 static inline double np_max(double a, double b) { return (a >= b || a != a) ? a : b; }
 static inline double np_min(double a, double b) { return (a <= b || a != a) ? a : b; }
 
-static inline double quantize(const hil_quant *q, double v)
+static inline __attribute__((always_inline)) double quantize(const hil_quant *q, double v, const int on)
 {
-    if (!q->on) return v;
+    if (!on) return v;
     if (q->clip) v = np_min(np_max(v, q->lo), q->hi);
     return nearbyint((v - q->offset) / q->scale) * q->scale + q->offset;   /* np.round: ties to even */
 }
@@ -106,14 +106,18 @@ static inline double ring_push_read(ring *r, double v, int64_t steps)
 /* hil.model.DiscreteModel.step: out_j = sum_i x_i a[j][i] + u b_u[j] + rho b_rho[j] (+ extra). */
 static inline void lti4_step(const hil_lti4 *m, double *x, double u, double rho, const double *w)
 {
-    double y[4];
-    for (int j = 0; j < 4; j++) {
-        const double *a = m->a + 4 * j;
-        double s = x[0] * a[0] + x[1] * a[1] + x[2] * a[2] + x[3] * a[3] + u * m->b_u[j] + rho * m->b_rho[j];
-        for (int64_t e = 0; e < m->n_extra; e++) s = s + w[e] * m->b_extra[e][j];
-        y[j] = s;
+    const double *a = m->a;
+    double y0 = x[0] * a[0] + x[1] * a[1] + x[2] * a[2] + x[3] * a[3] + u * m->b_u[0] + rho * m->b_rho[0];
+    double y1 = x[0] * a[4] + x[1] * a[5] + x[2] * a[6] + x[3] * a[7] + u * m->b_u[1] + rho * m->b_rho[1];
+    double y2 = x[0] * a[8] + x[1] * a[9] + x[2] * a[10] + x[3] * a[11] + u * m->b_u[2] + rho * m->b_rho[2];
+    double y3 = x[0] * a[12] + x[1] * a[13] + x[2] * a[14] + x[3] * a[15] + u * m->b_u[3] + rho * m->b_rho[3];
+    for (int64_t e = 0; e < m->n_extra; e++) {   /* disturbance columns, after the paper's two inputs */
+        y0 = y0 + w[e] * m->b_extra[e][0];
+        y1 = y1 + w[e] * m->b_extra[e][1];
+        y2 = y2 + w[e] * m->b_extra[e][2];
+        y3 = y3 + w[e] * m->b_extra[e][3];
     }
-    memcpy(x, y, sizeof y);
+    x[0] = y0; x[1] = y1; x[2] = y2; x[3] = y3;
 }
 
 typedef struct {
@@ -128,7 +132,7 @@ typedef struct {
 } ctrl_state;
 
 /* hil.control.pid.PidController.update */
-static double pid_update(const hil_ctrl *c, ctrl_state *s, double y)
+static inline double pid_update(const hil_ctrl *c, ctrl_state *s, double y)
 {
     double e = -y;
     double e_prev = s->first ? e : s->e_prev;
@@ -145,20 +149,25 @@ static double pid_update(const hil_ctrl *c, ctrl_state *s, double y)
     return out;
 }
 
-/* hil.control.q_filter.QFilter.update */
-static double q_update(const hil_ctrl *c, ctrl_state *s, double u)
+/* hil.control.q_filter.QFilter.update (order 2, the Table 2 filter, unrolled; any other order looped) */
+static inline double q_update(const hil_ctrl *c, ctrl_state *s, double u)
 {
     const double *b = c->q_b, *a = c->q_a;
     double *z = s->qz;
-    int64_t last = c->q_order - 1;
     double y = b[0] != 0.0 ? z[0] + b[0] * u : z[0] + 0.0;
+    if (c->q_order == 2) {
+        z[0] = b[1] * u - a[1] * y + z[1];
+        z[1] = b[2] * u - a[2] * y;
+        return y;
+    }
+    int64_t last = c->q_order - 1;
     for (int64_t i = 0; i < last; i++) z[i] = b[i + 1] * u - a[i + 1] * y + z[i + 1];
     z[last] = b[last + 1] * u - a[last + 1] * y;
     return y;
 }
 
 /* hil.control.cdob.StandardCdob / hil.control.modified_cdob.ModifiedCdob */
-static double cdob_update(const hil_ctrl *c, ctrl_state *s, double y, double rho_model)
+static inline double cdob_update(const hil_ctrl *c, ctrl_state *s, double y, double rho_model)
 {
     double y_fb = y + q_update(c, s, s->xn[3] - y);
     double u = pid_update(c, s, y_fb);
@@ -167,7 +176,7 @@ static double cdob_update(const hil_ctrl *c, ctrl_state *s, double y, double rho
 }
 
 /* hil.control.smith.SmithPredictor */
-static double smith_update(const hil_ctrl *c, ctrl_state *s, double y)
+static inline double smith_update(const hil_ctrl *c, ctrl_state *s, double y)
 {
     double yn = s->xn[3];
     double yn_delayed = ring_push_read(&s->smith, yn, c->smith_steps);
@@ -176,9 +185,10 @@ static double smith_update(const hil_ctrl *c, ctrl_state *s, double y)
     return u;
 }
 
-static double ctrl_update(const hil_ctrl *c, ctrl_state *s, double y, double rho)
+static inline __attribute__((always_inline)) double ctrl_update(const hil_ctrl *c, ctrl_state *s, double y,
+                                                                double rho, const int64_t kind)
 {
-    switch (c->kind) {
+    switch (kind) {
     case HIL_PID: return pid_update(c, s, y);
     case HIL_CDOB: return cdob_update(c, s, y, 0.0);
     case HIL_CDOB_PID: return cdob_update(c, s, y, rho);
@@ -195,6 +205,36 @@ static int ring_alloc(ring *r, int64_t max_steps)
     return r->buf != NULL;
 }
 
+/* The step loop of one run. Always inlined with constant `kind` and `quantized`, so the compiler
+   emits one branch-free loop per controller and quantizer setting (run_one picks it). */
+static inline __attribute__((always_inline)) void run_loop(const hil_run *r, ctrl_state *s, ring *fwd, ring *back,
+                                                           ring *rho_line, int64_t n_steps, const hil_quant *qm,
+                                                           const hil_quant *qc, const int64_t kind,
+                                                           const int quantized)
+{
+    const hil_ctrl *c = &r->ctrl;
+    double x[4] = {0.0, 0.0, 0.0, 0.0};
+    double w[HIL_EXTRA_MAX] = {0.0};
+    for (int64_t k = 0; k < n_steps; k++) {
+        if (r->states) memcpy(r->states + 4 * k, x, sizeof x);
+        double rho_k = r->rho[k];
+        int64_t d_back = r->back[k * r->back_stride];
+        double y_sent = quantize(qm, x[3], quantized && qm->on);
+        if (r->noise) y_sent = y_sent + r->noise[k * r->noise_stride];
+        double y = ring_push_read(back, y_sent, d_back);
+        double rho_c = r->measured_rho ? ring_push_read(rho_line, rho_k, d_back) : rho_k;
+        double u = ctrl_update(c, s, y, rho_c, kind);
+        if (r->steer) r->steer[k] = u;
+        double u_plant = ring_push_read(fwd, quantize(qc, u, quantized && qc->on), r->fwd[k * r->fwd_stride]);
+        for (int64_t e = 0; e < r->plant.n_extra; e++) w[e] = r->extra[e][k * r->extra_stride[e]];
+        lti4_step(&r->plant, x, u_plant, rho_k, w);
+    }
+}
+
+#define HIL_LOOP(kind)                                                                                   \
+    (quantized ? run_loop(r, &s, &fwd, &back, &rho_line, n_steps, qm, qc, kind, 1)                     \
+               : run_loop(r, &s, &fwd, &back, &rho_line, n_steps, qm, qc, kind, 0))
+
 /* Simulate one run for n_steps; 0 on success, -1 if out of memory, -2 on a bad parameter. */
 static int run_one(const hil_run *r, int64_t n_steps, const hil_quant *qm, const hil_quant *qc)
 {
@@ -209,21 +249,12 @@ static int run_one(const hil_run *r, int64_t n_steps, const hil_quant *qm, const
     int ok = ring_alloc(&fwd, r->fwd_max) && ring_alloc(&back, r->back_max) && ring_alloc(&rho_line, r->back_max)
              && ring_alloc(&s.smith, c->kind == HIL_SMITH ? c->smith_steps : 0);
     if (ok) {
-        double x[4] = {0.0, 0.0, 0.0, 0.0};
-        double w[HIL_EXTRA_MAX] = {0.0};
-        for (int64_t k = 0; k < n_steps; k++) {
-            if (r->states) memcpy(r->states + 4 * k, x, sizeof x);
-            double rho_k = r->rho[k];
-            int64_t d_back = r->back[k * r->back_stride];
-            double y_sent = quantize(qm, x[3]);
-            if (r->noise) y_sent = y_sent + r->noise[k * r->noise_stride];
-            double y = ring_push_read(&back, y_sent, d_back);
-            double rho_c = r->measured_rho ? ring_push_read(&rho_line, rho_k, d_back) : rho_k;
-            double u = ctrl_update(c, &s, y, rho_c);
-            if (r->steer) r->steer[k] = u;
-            double u_plant = ring_push_read(&fwd, quantize(qc, u), r->fwd[k * r->fwd_stride]);
-            for (int64_t e = 0; e < r->plant.n_extra; e++) w[e] = r->extra[e][k * r->extra_stride[e]];
-            lti4_step(&r->plant, x, u_plant, rho_k, w);
+        int quantized = qm->on || qc->on;
+        switch (c->kind) {   /* adding a controller: one more case */
+        case HIL_PID: HIL_LOOP(HIL_PID); break;
+        case HIL_CDOB: HIL_LOOP(HIL_CDOB); break;
+        case HIL_CDOB_PID: HIL_LOOP(HIL_CDOB_PID); break;
+        case HIL_SMITH: HIL_LOOP(HIL_SMITH); break;
         }
     }
     free(fwd.buf);

@@ -20,6 +20,7 @@ from __future__ import annotations
 import ctypes
 import logging
 import math
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -106,8 +107,12 @@ def simulate_kernel(
     measurement_quantizer=None,
     command_quantizer=None,
     progress=None,
+    timings: dict | None = None,
 ):
-    """:func:`hil.sim.closed_loop.simulate` on the compiled kernel (same parameters, same :class:`SimResult`)."""
+    """:func:`hil.sim.closed_loop.simulate` on the compiled kernel (same parameters, same :class:`SimResult`).
+
+    ``timings``, if given, receives ``c_s``: the wall time spent inside the C loop (benchmarks).
+    """
     from hil.sim.closed_loop import SimResult
 
     lib = load_kernel()
@@ -164,6 +169,7 @@ def simulate_kernel(
         raise SimulationError("compiled kernel and hil.sim.kernel_pack disagree on the run record layout")
     chunk = max(1, n_runs // 50) if progress is not None else n_runs
     base = ctypes.addressof(recs)
+    c0 = time.perf_counter()
     for start in range(0, n_runs, chunk):
         if progress is not None:
             progress(start / n_runs)
@@ -171,6 +177,8 @@ def simulate_kernel(
         rc = lib.lib.hil_kernel_run(base + start * size, count, n_max, ctypes.byref(qm), ctypes.byref(qc))
         if rc:
             raise SimulationError(f"simulator kernel failed (code {rc})")
+    if timings is not None:
+        timings["c_s"] = time.perf_counter() - c0
     if progress is not None:
         progress(1.0)
 
