@@ -14,7 +14,7 @@ import pytest
 from hil.cli.main import main
 from hil.errors import ConfigError
 from hil.scenario import parse_scenario
-from hil.sim.closed_loop import simulate
+from hil.sim.scenario_run import simulate_scenario
 from hil.sweep.run import run_sweep
 from hil.sweep.spec import load_sweep, parse_sweep
 from hil.sweep.store import read_table
@@ -42,8 +42,7 @@ def test_small_sweep_rows_are_the_simulator_s_metrics_of_each_run(tmp_path):
     assert [r["run"] for r in outcome.rows] == list(range(16))
     for r, values in zip(outcome.rows, spec.values()):
         assert tuple(r[k] for k in spec.axis_keys) == values
-        sc = parse_scenario(spec.scenario_dict(values))
-        res = simulate([sc.run_spec()], config=sc.controller_config(), settle_s=sc.settle_s)
+        res = simulate_scenario(parse_scenario(spec.scenario_dict(values)))
         assert {k: r[k] for k in res.metrics[0].as_dict()} == res.metrics[0].as_dict()
     # the paper's finding survives the sweep: PID alone is unstable at 0.1 s, the modified CDOB is not
     by = {(r["controller.name"], r["vehicle.speed_mps"], r["delay.fwd_s"]): r["stable"] for r in outcome.rows}

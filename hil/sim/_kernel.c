@@ -26,7 +26,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define HIL_KERNEL_ABI 1
+#define HIL_KERNEL_ABI 2
 #define HIL_Q_MAX 8          /* largest Q-filter order */
 #define HIL_EXTRA_MAX 4      /* extra plant input columns (disturbances) */
 
@@ -69,7 +69,9 @@ typedef struct {
     int64_t fwd_stride, fwd_max;
     const int64_t *back;          /* plant->ECU delay (steps) */
     int64_t back_stride, back_max;
-    int64_t measured_rho;         /* controller's curvature delayed like e_y */
+    int64_t measured_rho;         /* controller's curvature as received (delayed by rho_delay) */
+    const int64_t *rho_delay;     /* its delay (steps) at step k: rho_delay[k * rho_stride] */
+    int64_t rho_stride, rho_max;
     const double *noise;          /* additive e_y measurement noise, or NULL */
     int64_t noise_stride;
     const double *extra[HIL_EXTRA_MAX];  /* per-step extra plant inputs */
@@ -222,7 +224,7 @@ static inline __attribute__((always_inline)) void run_loop(const hil_run *r, ctr
         double y_sent = quantize(qm, x[3], quantized && qm->on);
         if (r->noise) y_sent = y_sent + r->noise[k * r->noise_stride];
         double y = ring_push_read(back, y_sent, d_back);
-        double rho_c = r->measured_rho ? ring_push_read(rho_line, rho_k, d_back) : rho_k;
+        double rho_c = r->measured_rho ? ring_push_read(rho_line, rho_k, r->rho_delay[k * r->rho_stride]) : rho_k;
         double u = ctrl_update(c, s, y, rho_c, kind);
         if (r->steer) r->steer[k] = u;
         double u_plant = ring_push_read(fwd, quantize(qc, u, quantized && qc->on), r->fwd[k * r->fwd_stride]);
@@ -246,7 +248,7 @@ static int run_one(const hil_run *r, int64_t n_steps, const hil_quant *qm, const
     memset(&s, 0, sizeof s);
     s.first = 1;
     ring fwd = {0}, back = {0}, rho_line = {0};
-    int ok = ring_alloc(&fwd, r->fwd_max) && ring_alloc(&back, r->back_max) && ring_alloc(&rho_line, r->back_max)
+    int ok = ring_alloc(&fwd, r->fwd_max) && ring_alloc(&back, r->back_max) && ring_alloc(&rho_line, r->rho_max)
              && ring_alloc(&s.smith, c->kind == HIL_SMITH ? c->smith_steps : 0);
     if (ok) {
         int quantized = qm->on || qc->on;

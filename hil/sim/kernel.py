@@ -104,6 +104,7 @@ def simulate_kernel(
     divergence_bound_m: float = 1.0,
     delay_fwd: DelayModel | None = None,
     delay_back: DelayModel | None = None,
+    delay_rho: DelayModel | None = None,
     measurement_quantizer=None,
     command_quantizer=None,
     progress=None,
@@ -113,7 +114,7 @@ def simulate_kernel(
 
     ``timings``, if given, receives ``c_s``: the wall time spent inside the C loop (benchmarks).
     """
-    from hil.sim.closed_loop import SimResult
+    from hil.sim.closed_loop import SimResult, _known_delay_steps
 
     lib = load_kernel()
     if lib is None:
@@ -132,9 +133,11 @@ def simulate_kernel(
 
     fwd = delay_fwd or ConstantDelay([r.delay_fwd_s for r in runs], dt, "ECU->plant delay")
     back = delay_back or ConstantDelay([r.delay_back_s for r in runs], dt, "plant->ECU delay")
+    rho_model = back if delay_rho is None else delay_rho
     fwd_tab, fwd_stride = step_table(fwd, n_runs, n_max)
     back_tab, back_stride = step_table(back, n_runs, n_max)
-    known = fwd_tab[:, 0] + back_tab[:, 0]  # the Smith predictor's round trip, as the objects are told
+    rho_tab, rho_stride = (back_tab, back_stride) if delay_rho is None else step_table(delay_rho, n_runs, n_max)
+    known = [_known_delay_steps(r, dt) for r in runs]  # the predictor's round trip, as the objects are told
 
     rho_cache: dict = {}
     plant_cache: dict = {}
@@ -161,6 +164,7 @@ def simulate_kernel(
         rec.fwd, rec.fwd_stride, rec.fwd_max = fwd_tab[i].ctypes.data, fwd_stride, fwd.max_steps
         rec.back, rec.back_stride, rec.back_max = back_tab[i].ctypes.data, back_stride, back.max_steps
         rec.measured_rho = int(r.curvature_source == "measured")
+        rec.rho_delay, rec.rho_stride, rec.rho_max = rho_tab[i].ctypes.data, rho_stride, rho_model.max_steps
         rec.states = states[i].ctypes.data
         rec.steer = steer[i].ctypes.data
     qm, qc = kp.pack_quantizer(measurement_quantizer), kp.pack_quantizer(command_quantizer)

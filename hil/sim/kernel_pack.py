@@ -51,7 +51,8 @@ class Quant(ctypes.Structure):
 
 class Run(ctypes.Structure):
     _fields_ = [("plant", Lti4), ("ctrl", Ctrl), ("rho", _p), ("fwd", _p), ("fwd_stride", _i), ("fwd_max", _i),
-                ("back", _p), ("back_stride", _i), ("back_max", _i), ("measured_rho", _i), ("noise", _p),
+                ("back", _p), ("back_stride", _i), ("back_max", _i), ("measured_rho", _i), ("rho_delay", _p),
+                ("rho_stride", _i), ("rho_max", _i), ("noise", _p),
                 ("noise_stride", _i), ("extra", _p * EXTRA_MAX), ("extra_stride", _i * EXTRA_MAX),
                 ("states", _p), ("steer", _p)]
 

@@ -35,45 +35,67 @@ def _path(scenario):
     return _PATHS[key]
 
 
+def _constant_links(plan) -> bool:
+    g = plan.gateway
+    return all(g.delay(d).is_constant and g.loss(d).kind == "none" for d in ("fwd", "back"))
+
+
 def validate_scenario(d: dict):
-    """One run's scenario through the scenario validator and the simulator's own checks; the :class:`Scenario`.
+    """One run's scenario through the scenario validator and the run planner; the :class:`Scenario`.
 
     Paths are built once per distinct ``[path]`` table per process.
     """
     from hil.delay import delay_to_steps
-    from hil.scenario import parse_scenario
+    from hil.scenario import parse_scenario, plan_run
+    from hil.sim.scenario_run import run_spec
 
     scenario = parse_scenario(d)
-    spec = scenario.run_spec(_path(scenario))  # controller, delays, speed
+    plan = plan_run(scenario, clock="lockstep", path=_path(scenario))
+    spec = run_spec(plan)  # controller, delays, speed
     for what, delay_s in (("ECU->plant delay", spec.delay_fwd_s), ("plant->ECU delay", spec.delay_back_s)):
         delay_to_steps(delay_s, scenario.dt_s, what)  # a whole number of controller steps
     return scenario
 
 
 def scenario_inputs(scenario):
-    """What the simulator needs for one validated scenario: ``(RunSpec, ControllerConfig, settle_s)``."""
-    return scenario.run_spec(_path(scenario)), scenario.controller_config(), scenario.settle_s
+    """``(RunSpec, ControllerConfig, settle_s, plan)`` of one validated scenario, as :func:`simulate_scenario` has them."""
+    from hil.scenario import plan_run
+    from hil.sim.scenario_run import run_spec
+
+    plan = plan_run(scenario, clock="lockstep", path=_path(scenario))
+    spec = run_spec(plan)
+    return spec, scenario.controller_config(), plan.duration_s - spec.duration_s, plan
 
 
 def run_chunk(chunk_id: int, items: list[tuple[int, tuple, object]], axis_keys: tuple[str, ...],
               engine: str = "auto") -> list[dict]:
-    """Simulate one chunk of ``(run index, axis values, validated Scenario)``; one row per run, in order."""
+    """Simulate one chunk of ``(run index, axis values, validated Scenario)``; one row per run, in order.
+
+    Runs whose gateway links are constant and lossless share one batched :func:`simulate` call per
+    controller configuration; a run with delay or loss models goes through
+    :func:`hil.sim.scenario_run.simulate_scenario` (its per-step delays, as ``hil sim`` runs it).
+    """
     from hil.sim.closed_loop import simulate
+    from hil.sim.scenario_run import simulate_scenario
 
     inputs = [scenario_inputs(sc) for _, _, sc in items]
     groups: dict[tuple, list[int]] = {}
-    for j, (_, config, settle) in enumerate(inputs):
-        groups.setdefault((config, settle), []).append(j)
-    rows: list[dict | None] = [None] * len(items)
+    results: dict[int, object] = {}
+    for j, (_, config, settle, plan) in enumerate(inputs):
+        if _constant_links(plan):
+            groups.setdefault((config, settle), []).append(j)
+        else:
+            results[j] = simulate_scenario(plan, engine=engine).metrics[0]
     for (config, settle), members in groups.items():
         result = simulate([inputs[j][0] for j in members], config=config, settle_s=settle, engine=engine)
-        for j, m in zip(members, result.metrics):
-            index, values, _ = items[j]
-            spec = inputs[j][0]
-            rows[j] = {"run": index, **dict(zip(axis_keys, values)), "path": spec.path.name,
-                       "controller": spec.controller, "delay_fwd_s": spec.delay_fwd_s,
-                       "delay_back_s": spec.delay_back_s, "speed_mps": spec.speed_mps, **m.as_dict()}
-    return rows  # type: ignore[return-value]
+        results.update(zip(members, result.metrics))
+    rows = []
+    for j, (index, values, _) in enumerate(items):
+        spec = inputs[j][0]
+        rows.append({"run": index, **dict(zip(axis_keys, values)), "path": spec.path.name,
+                     "controller": spec.controller, "delay_fwd_s": spec.delay_fwd_s,
+                     "delay_back_s": spec.delay_back_s, "speed_mps": spec.speed_mps, **results[j].as_dict()})
+    return rows
 
 
 def run_inline(chunks: Iterable[Chunk], axis_keys, engine: str, chunk_fn: ChunkFn = run_chunk
