@@ -407,46 +407,25 @@ def test_a_realtime_run_completes_and_logs_every_step_of_every_node(realtime_run
 
 
 @pytest.mark.rig
-def test_a_realtime_runs_max_ey_is_within_the_delay_derived_tolerance_of_the_offline_simulation(realtime_run):
-    """Real time differs from the offline loop only by *when* things happen.
+def test_a_realtime_run_equals_the_offline_simulation_driven_by_the_delays_it_applied(realtime_run):
+    """The rig is right under any host load: what differs from lockstep is *when* things happen, and the log says.
 
-    Derivation. The rig's loop is the simulator's loop (same objects, same quantizers) except that
-    a command may reach the plant later than the simulator's ``dt + fwd + back``: a late wake, a
-    host pause (every process stops; the plant then catches up holding its command, the ECU with
-    its held sample), a release after its deadline, the ECU's sample arriving after its slot. The
-    log measures this per plant step as the age of the command in force (``summary.json``
-    ``command_age_s``: plant step minus the command's ``STEP``), to one step (a command arriving
-    between the plant's receive and its send is attributed a step early). So at every step the
-    loop delay lies in ``[d - dt, d + δ]`` with ``δ = max(age) - nominal + dt`` (the extra
-    ``dt``: the START alignment of the ECU's feed-forward, one step either way). Its max |e_y| is
-    taken to lie within the envelope of the offline max |e_y| over the constant delays
-    ``d + j dt``, ``-1 <= j <= δ / dt``, added to the forward or to the back delay (the simulator
-    with the DBC quantizers, as on the bus), widened by half an ``E_Y`` step (the log holds the
-    quantized value); the envelope, not the end points, since max |e_y| need not be monotonic.
-
-    Why the max and not the p99 of the age: the host pauses bunch the extra delay, and a
-    time-varying delay hurts more than a constant one of its p99. Measured on the full single
-    lane change (0.1 s input delay): age p99 0.161 s, max 0.216 s; rig max |e_y| 0.321 m, offline
-    0.158 m at 0.1 s, 0.257 m at 0.161 s, 0.345 m at 0.216 s; the offline simulation driven by
-    the per-step delays reconstructed from that log gave 0.324 m (docs/running.md).
+    Every ``STEERING_CMD`` names the plant step of the ``e_y`` it was computed from, and every
+    ``TRACKING_AUX`` names the command the plant applied over the step it just integrated (alive
+    counter and loop delay). Driven by these per-step delays, whatever pauses, catch-ups and jitter
+    produced them, the offline simulator steps the same objects through the same inputs as the
+    rig's processes did, with the same bus quantization: its e_y equals the rig's logged E_Y up to
+    float noise (1e-9 m; in fact 0), over every step of the run. (A bound from constant-delay
+    envelopes does not hold: a time-varying delay is not bounded by the constant delays it visits.)
     """
     code, stdout, stderr, run_dir, s = realtime_run
     assert code == 0, stderr
-    sc = load_scenario(SMOKE)
-    dt = sc.dt_s
-    age = s["command_age_s"]
-    delta = max(0.0, age["max"] - age["nominal"]) + dt
-    j = np.unique(np.concatenate(([-1], np.round(np.linspace(0, delta / dt, 16))))).astype(int)
-    specs = [replace(run_spec(sc), delay_fwd_s=max(0.0, sc.delay_fwd_s + k * dt)) for k in j]
-    specs += [replace(run_spec(sc), delay_back_s=max(0.0, sc.delay_back_s + k * dt)) for k in j]
-    res = quantized_sim(sc, specs)
-    n = s["n_steps"]
-    env = np.array([np.max(np.abs(res.e_y_m[i, :n])) for i in range(len(specs))])
-    lo, hi = env.min() - q_ey() / 2, env.max() + q_ey() / 2
-    assert lo <= s["max_abs_ey_m"] <= hi, (s["max_abs_ey_m"], lo, hi, delta)
-    # the summary's own offline figure is the j = 0 member of the envelope
-    k0 = int(np.nonzero(j == 0)[0][0])
-    assert s["offline"]["max_abs_ey_quantized_m"] == pytest.approx(env[k0], abs=1e-12)
+    off = s["offline_applied"]
+    assert off["ey_diff_max_m"] <= 1e-9, off
+    if off["steps_compared"] == s["n_steps"] == s["steps_logged"]:
+        assert off["max_abs_ey_m"] == pytest.approx(s["max_abs_ey_m"], abs=q_ey() / 2)  # the log holds E_Y quantized
+    else:  # only a log that lacks frames the nodes sent stops the comparison early, and it says so
+        assert any("missing from" in n for n in s["notes"]), (off, s["notes"])
 
 
 @pytest.mark.rig

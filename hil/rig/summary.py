@@ -16,6 +16,13 @@ Keys (SI units; distributions are ``{"n", "p50", "p99", "max", "mean"}``):
     the DBC quantizers (:func:`hil.rig.lockstep.dbc_quantizer`), and the rig's
     ``e_y`` minus each, step by step (``ey_diff_max_m``,
     ``ey_diff_quantized_max_m``; the lockstep anchor is the latter, ~1e-12).
+``offline_applied``
+    The oracle for "the rig is right" under any host load
+    (:mod:`hil.logs.applied`): the offline simulation driven by the per-step
+    delays the log shows the rig applied (which command each plant step
+    integrated, which ``e_y`` each ECU step used), with the bus's quantization,
+    against the rig's ``e_y`` (``ey_diff_max_m``: 0 up to float noise), over
+    ``steps_compared`` steps; ``ecu_lag_steps``, ``notes``.
 ``delay_fwd_s``, ``delay_back_s``
     Delays the gateway *applied* (release time - receive time, its own
     clock), from its statistics; ``delay_lateness_s`` per direction: applied -
@@ -132,6 +139,22 @@ def _offline(plan, steps: np.ndarray, e_y: np.ndarray) -> dict:
     out["_traces"] = (plain.e_y_m[0, :n_sim], quant.e_y_m[0, :n_sim], plain.states[0, :n_sim],
                       plain.steer_rad[0, :n_sim])
     return out
+
+
+def _offline_applied(plan, analysis, steps: np.ndarray, e_y: np.ndarray, notes: list) -> dict | None:
+    from hil.errors import HilError
+    from hil.logs.applied import compare_applied
+
+    try:
+        c = compare_applied(plan, analysis.decoded, steps, e_y)
+    except HilError as exc:
+        notes.append(f"no offline simulation with the applied delays: {exc}")
+        return None
+    notes.extend(c.applied.notes)
+    return {"steps_compared": c.steps, "max_abs_ey_m": c.max_abs_ey_m, "ey_diff_max_m": c.ey_diff_max_m,
+            "ecu_lag_steps": c.applied.ecu_lag_steps,
+            "fwd_delay_steps": distribution(c.applied.fwd_steps[: c.applied.exact_steps]),
+            "back_delay_steps": distribution(c.applied.back_steps[: c.applied.exact_steps])}
 
 
 def _loop_latency(decoded) -> dict:
@@ -279,6 +302,7 @@ def build_summary(run_dir, *, plan, bus: str, probe=None,
         s["offline"] = None
         notes.append(f"no offline simulation: {exc}")
 
+    s["offline_applied"] = _offline_applied(plan, analysis, steps, e_y, notes) if analysis is not None else None
     gw = (nodes.get("gateway") or {}).get("gateway")
     for d in ("fwd", "back"):
         s[f"delay_{d}_s"] = {k: gw[d]["applied_s"][k] for k in ("n", "p50", "p99", "max", "mean")} if gw else None

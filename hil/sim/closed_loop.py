@@ -127,6 +127,7 @@ def simulate(
     command_quantizer: Callable[[np.ndarray], np.ndarray] | None = None,
     progress: ProgressFn | None = None,
     engine: str = "auto",
+    controller_start_step: int = 0,
 ) -> SimResult:
     """Simulate all ``runs`` at once on the step ``config.dt_s``.
 
@@ -157,8 +158,16 @@ def simulate(
         ``"auto"`` (default): the compiled kernel (:mod:`hil.sim.kernel`, equal to
         the objects to 1e-12) where it covers the request, else the objects;
         ``"kernel"``: the kernel or a :class:`SimulationError`; ``"objects"``: step the objects.
+    controller_start_step
+        Step at which the controllers are first stepped (before it the commands are 0): a
+        real-time ECU that started after the plant (:mod:`hil.logs.applied`). The objects step it.
     """
     from hil.sim.kernel import dispatch
+
+    if controller_start_step:
+        engine = "objects" if engine == "auto" else engine
+        if engine == "kernel":
+            raise SimulationError("the kernel starts the controllers at step 0")
 
     fast = dispatch(engine, runs, config=config, settle_s=settle_s, divergence_bound_m=divergence_bound_m,
                     delay_fwd=delay_fwd, delay_back=delay_back, delay_rho=delay_rho,
@@ -234,8 +243,9 @@ def simulate(
             rho_ctrl = rho_k
             if any_measured:
                 rho_ctrl = np.where(measured_rho, rho_line.push_and_read(rho_k, rho_delay.steps_at(k)), rho_k)
-            for g in groups:
-                u[g.rows] = g.controller.update(y_meas[g.rows], rho_ctrl[g.rows])
+            if k >= controller_start_step:
+                for g in groups:
+                    u[g.rows] = g.controller.update(y_meas[g.rows], rho_ctrl[g.rows])
             steer[:, k] = u
             u_sent = u if command_quantizer is None else command_quantizer(u)
             u_plant = fwd_line.push_and_read(u_sent, fwd.steps_at(k))

@@ -86,7 +86,7 @@ def plan_streams(plan: RunPlan, *, db=None) -> PlanStreams:
 
 
 def simulate_scenario(scenario_or_plan, *, path=None, quantized: bool = False, streams: PlanStreams | None = None,
-                      **kw) -> SimResult:
+                      spec: RunSpec | None = None, **kw) -> SimResult:
     """Simulate one scenario offline with its gateway models (``kw`` go to :func:`~hil.sim.closed_loop.simulate`).
 
     Parameters
@@ -98,14 +98,18 @@ def simulate_scenario(scenario_or_plan, *, path=None, quantized: bool = False, s
     quantized
         Apply the DBC quantization of ``E_Y`` and ``DELTA_F`` (what crosses the bus).
     streams
-        The plan's control streams if already computed (:func:`plan_streams`).
+        The plan's control streams if already computed (:func:`plan_streams`); not needed when
+        ``delay_fwd`` and ``delay_back`` are given.
+    spec
+        The run as :func:`run_spec` makes it, with changes (e.g. another curvature source).
     """
     plan = _plan(scenario_or_plan, path)
-    spec = run_spec(plan)
-    streams = plan_streams(plan) if streams is None else streams
+    spec = run_spec(plan) if spec is None else spec
+    if streams is None and not {"delay_fwd", "delay_back"} <= kw.keys():
+        streams = plan_streams(plan)
     kw.setdefault("config", plan.scenario.controller_config())
     kw.setdefault("settle_s", plan.duration_s - spec.duration_s)
-    for key, value in streams.delays().items():
+    for key, value in (streams.delays() if streams is not None else {}).items():
         kw.setdefault(key, value)
     if quantized:
         kw.setdefault("measurement_quantizer", dbc_quantizer("TRACKING_STATE", "E_Y"))
