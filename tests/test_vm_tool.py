@@ -15,6 +15,7 @@ import json
 import lzma
 import os
 import shutil
+import tempfile
 import stat
 import subprocess
 import sys
@@ -468,8 +469,19 @@ def test_vcan_up_on_this_host_either_works_idempotently_or_names_the_missing_mod
 def test_vcan_up_without_privileges_says_so():
     if os.geteuid() != 0 or not shutil.which("su"):
         pytest.skip("needs root to switch to an unprivileged user (CI runs as root)")
-    r = _run("vcan-up", "--names", "vcantest9", user="nobody")
-    assert r.returncode == 4 and "CAP_NET_ADMIN" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    # The unprivileged user runs a copy the user can read: a checkout may sit in a 0700 folder (CI's
+    # and pytest's temporary folders are), which is not what this test is about.
+    folder = Path(tempfile.mkdtemp(prefix="hil-vcan-up-"))
+    try:
+        folder.chmod(0o755)
+        script = folder / "vcan-up"
+        shutil.copy2(RIG / "vcan-up", script)
+        script.chmod(0o755)
+        cmd = ["su", "nobody", "-s", "/bin/bash", "-c", f"{script} --names vcantest9"]
+        r = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=60)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    assert r.returncode == 4 and "CAP_NET_ADMIN" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r
 
 
 def test_vcan_down_with_nothing_to_remove_is_a_no_op():
