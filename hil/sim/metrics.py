@@ -1,4 +1,31 @@
-"""Per-run tracking and steering metrics (the columns of ``results.csv``)."""
+"""Per-run tracking and steering metrics (the columns of ``results.csv``) and the run's verdict.
+
+The verdict (:func:`verdict`) is decided on the end of the run -- the straight
+run-out, where a stable loop has nothing left to do but decay:
+
+``unstable``
+    a non-finite sample, ``|e_y|`` beyond the divergence bound anywhere (the runs
+    that lose stability leave the path by metres), or, over the last
+    ``window_s``, an envelope that grows (second half over first half
+    ``> GROWTH_RATIO``) or a drift that does not decay (no oscillation, ratio
+    ``>= DECAY_RATIO``);
+``limit_cycle``
+    over the last ``window_s``, an oscillation (at least :data:`MIN_EXTREMA`
+    alternating extrema in the second half) whose amplitude neither decays nor
+    grows: ``DECAY_RATIO <= ratio <= GROWTH_RATIO``;
+``stable``
+    otherwise: the envelope shrinks (``ratio < DECAY_RATIO``) or is below
+    :data:`FLOOR_M` (rounding, quantization).
+
+The envelope of each half is its peak-to-peak ``e_y`` (an oscillation about a
+constant offset counts as an oscillation, a settled offset as settled; the
+offset is reported as ``e_y_end_m``). With halves of 1 s, ``DECAY_RATIO = 0.5``
+calls a response stable when it shrinks by half within a second (a dominant
+time constant under 1.44 s; the PID's design region Re s <= -2.5 rad/s shrinks
+by e^-2.5 = 0.08). A rate-limited limit cycle (PID past its delay margin, a
+2.3 mm cycle of ~75 ms period on the double lane change at 0.01 s on both
+paths) keeps its amplitude: ratio ~ 1, dozens of extrema.
+"""
 
 from __future__ import annotations
 
@@ -6,55 +33,86 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["RunMetrics", "run_metrics", "METRIC_COLUMNS"]
+__all__ = ["RunMetrics", "run_metrics", "verdict", "METRIC_COLUMNS", "VERDICTS"]
 
-#: Largest ratio of the run-out's peak |e_y| to the run's peak for a run to count as stable.
-TAIL_DECAY_FRACTION = 0.1
+VERDICTS = ("stable", "limit_cycle", "unstable")
+#: Run-out window the verdict looks at (s), split in two halves.
+WINDOW_S = 2.0
+#: Second-half over first-half envelope below which the response is decaying.
+DECAY_RATIO = 0.5
+#: ... and above which it is growing.
+GROWTH_RATIO = 2.0
+#: Extrema in the second half that make a non-decaying response an oscillation.
+MIN_EXTREMA = 4
+#: Peak-to-peak envelope (m) below which the end of a run counts as settled.
+FLOOR_M = 1e-5
 
-METRIC_COLUMNS = ("max_abs_ey_m", "rms_ey_m", "max_abs_steer_rad", "max_steer_rate_rad_s", "stable")
+METRIC_COLUMNS = ("max_abs_ey_m", "rms_ey_m", "e_y_end_m", "max_abs_steer_rad", "max_steer_rate_rad_s",
+                  "verdict", "stable")
 
 
 @dataclass(frozen=True)
 class RunMetrics:
-    """Summary of one run.
-
-    ``stable`` is true when every sample is finite, ``|e_y|`` stayed within the
-    divergence bound (the PID-only runs that lose stability run off the path by
-    metres) and the error dies out on the straight run-out: the largest ``|e_y|``
-    in the last ``tail_s`` is at most :data:`TAIL_DECAY_FRACTION` of the run's
-    largest. A stable closed loop (dominant poles at Re s <= -2.5 rad/s, so a
-    3 s run-out decays by e^-7.5) passes by orders of magnitude; a loop past its
-    delay margin oscillates undamped (a rate-limited limit cycle) or grows, and fails.
-    """
+    """Summary of one run; ``stable`` is ``verdict == "stable"``."""
 
     max_abs_ey_m: float
     rms_ey_m: float
+    e_y_end_m: float
     max_abs_steer_rad: float
     max_steer_rate_rad_s: float
-    stable: bool
+    verdict: str
+
+    @property
+    def stable(self) -> bool:
+        return self.verdict == "stable"
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        return asdict(self) | {"stable": self.stable}
 
 
-def run_metrics(
-    e_y_m: np.ndarray, steer_rad: np.ndarray, dt_s: float, *, divergence_bound_m: float, tail_s: float = 1.0
-) -> RunMetrics:
-    """Metrics of one run's ``e_y`` (m) and steering command (rad) sampled every ``dt_s``.
+def _extrema(x: np.ndarray) -> int:
+    """Number of strict local extrema (sign changes of the first difference, flat steps skipped)."""
+    d = np.diff(x)
+    s = np.sign(d[d != 0])
+    return int(np.count_nonzero(s[1:] != s[:-1]))
 
-    ``tail_s`` is the window at the end of the run (s) checked for decay.
-    """
-    finite = bool(np.all(np.isfinite(e_y_m)) and np.all(np.isfinite(steer_rad)))
+
+def verdict(e_y_m: np.ndarray, dt_s: float, *, divergence_bound_m: float, window_s: float = WINDOW_S) -> str:
+    """``stable``, ``limit_cycle`` or ``unstable`` for one run's ``e_y`` (see the module docstring)."""
+    e = np.asarray(e_y_m, dtype=float)
+    if e.size == 0:
+        return "stable"
+    if not np.all(np.isfinite(e)) or np.max(np.abs(e)) > divergence_bound_m:
+        return "unstable"
+    n = max(2, min(e.size, round(window_s / dt_s)))
+    tail = e[-n:]
+    first, second = tail[: n // 2], tail[n // 2:]
+    a1, a2 = float(np.ptp(first)), float(np.ptp(second))
+    if a2 <= FLOOR_M:
+        return "stable"
+    ratio = a2 / a1 if a1 > 0 else np.inf
+    if ratio < DECAY_RATIO:
+        return "stable"
+    if ratio > GROWTH_RATIO or _extrema(second) < MIN_EXTREMA:
+        return "unstable"
+    return "limit_cycle"
+
+
+def run_metrics(e_y_m: np.ndarray, steer_rad: np.ndarray, dt_s: float, *, divergence_bound_m: float,
+                window_s: float = WINDOW_S) -> RunMetrics:
+    """Metrics of one run's ``e_y`` (m) and steering command (rad) sampled every ``dt_s``."""
     max_ey = float(np.max(np.abs(e_y_m))) if e_y_m.size else 0.0
     rms = float(np.sqrt(np.mean(np.square(e_y_m)))) if e_y_m.size else 0.0
     max_u = float(np.max(np.abs(steer_rad))) if steer_rad.size else 0.0
-    n_tail = max(1, min(e_y_m.size, round(tail_s / dt_s)))
-    tail = float(np.max(np.abs(e_y_m[-n_tail:]))) if e_y_m.size else 0.0
     rate = float(np.max(np.abs(np.diff(steer_rad))) / dt_s) if steer_rad.size > 1 else 0.0
+    v = verdict(e_y_m, dt_s, divergence_bound_m=divergence_bound_m, window_s=window_s)
+    if not np.all(np.isfinite(steer_rad)):
+        v = "unstable"
     return RunMetrics(
         max_abs_ey_m=max_ey,
         rms_ey_m=rms,
+        e_y_end_m=float(e_y_m[-1]) if e_y_m.size else 0.0,
         max_abs_steer_rad=max_u,
         max_steer_rate_rad_s=rate,
-        stable=finite and max_ey <= divergence_bound_m and tail <= TAIL_DECAY_FRACTION * max_ey,
+        verdict=v,
     )

@@ -117,12 +117,12 @@ def write_results_csv(rows: list[dict], file: FsPath) -> None:
 def summary_table(rows: list[dict]) -> str:
     """A fixed-width table of the rows for the terminal."""
     head = f"{'path':<20} {'controller':<10} {'delay_s':>7} {'max|e_y| m':>11} {'rms e_y m':>10} " \
-           f"{'max|d| rad':>10} {'max rate':>9} {'stable':>6}"
+           f"{'e_y end m':>10} {'max|d| rad':>10} {'max rate':>9} {'verdict':>11}"
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
             f"{r['path']:<20} {r['controller']:<10} {r['delay_s']:>7.3f} {r['max_abs_ey_m']:>11.4g} "
-            f"{r['rms_ey_m']:>10.4g} {r['max_abs_steer_rad']:>10.4g} {r['max_steer_rate_rad_s']:>9.3g} "
-            f"{'yes' if r['stable'] else 'NO':>6}"
+            f"{r['rms_ey_m']:>10.4g} {r['e_y_end_m']:>10.3g} {r['max_abs_steer_rad']:>10.4g} "
+            f"{r['max_steer_rate_rad_s']:>9.3g} {r['verdict']:>11}"
         )
     return "\n".join(lines)
