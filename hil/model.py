@@ -9,7 +9,10 @@ Eq. (5)::
     dx/dt = A(V) x + B_u(V) delta_f + B_rho(V) rho_ref        (5)
 
 The yaw-moment disturbance ``M_zd`` of Eq. (5) is kept as an optional third
-input column for completeness; the paper ignores it and so does the rig.
+input column; the paper ignores it. The plant the simulator runs need not be the
+controller's nominal model (:class:`PlantSpec`, :class:`DiscretePlant`): other
+parameters and speed, a steering actuator lag, unknown disturbances (a steering
+offset, ``M_zd``, a lateral force ``F_y`` at the CG) and e_y sensor noise.
 
 Sign convention: ``e_y > 0`` means the preview point lies to the left of the
 path; a positive ``delta_f`` steers left and increases ``e_y``.
@@ -29,7 +32,17 @@ import numpy as np
 
 from hil.errors import ModelError
 
-__all__ = ["VehicleParams", "PathTrackingModel", "DiscreteModel", "TABLE1"]
+__all__ = [
+    "VehicleParams",
+    "PathTrackingModel",
+    "DiscreteModel",
+    "TABLE1",
+    "ActuatorSpec",
+    "SensorSpec",
+    "PlantSpec",
+    "DiscretePlant",
+    "VEHICLE_KEYS",
+]
 
 
 @dataclass(frozen=True)
@@ -107,9 +120,9 @@ class PathTrackingModel:
 
     Attributes
     ----------
-    a, b_u, b_rho, b_mz, c
+    a, b_u, b_rho, b_mz, b_fy, c
         ``A`` (4x4), input column for ``delta_f`` (4,), curvature column (4,),
-        yaw-moment column (4,), output row selecting ``e_y`` (4,).
+        yaw-moment column (4,), lateral-force column (4,), output row selecting ``e_y`` (4,).
     """
 
     params: VehicleParams
@@ -118,6 +131,7 @@ class PathTrackingModel:
     b_u: np.ndarray = field(repr=False)
     b_rho: np.ndarray = field(repr=False)
     b_mz: np.ndarray = field(repr=False)
+    b_fy: np.ndarray = field(repr=False)
     c: np.ndarray = field(repr=False)
 
     STATE_NAMES = ("beta_rad", "r_rad_s", "dpsi_rad", "e_y_m")
@@ -140,11 +154,14 @@ class PathTrackingModel:
         b_u = np.array([cf / (m * v), cf * lf / iz, 0.0, 0.0])
         b_rho = np.array([0.0, 0.0, -v, -ls * v])
         b_mz = np.array([0.0, 1.0 / iz, 0.0, 0.0])
+        # A lateral force F_y at the CG: M V (beta' + r) = sum F_y (the first row of Eq. 1),
+        # so F_y enters beta' as 1 / (M V) and, acting at the CG, adds no yaw moment.
+        b_fy = np.array([1.0 / (m * v), 0.0, 0.0, 0.0])
         c = np.array([0.0, 0.0, 0.0, 1.0])
-        for arr in (a, b_u, b_rho, b_mz):
+        for arr in (a, b_u, b_rho, b_mz, b_fy):
             arr.setflags(write=False)
         c.setflags(write=False)
-        return cls(params=p, speed_mps=v, a=a, b_u=b_u, b_rho=b_rho, b_mz=b_mz, c=c)
+        return cls(params=p, speed_mps=v, a=a, b_u=b_u, b_rho=b_rho, b_mz=b_mz, b_fy=b_fy, c=c)
 
     @property
     def preview_distance_m(self) -> float:
@@ -225,3 +242,146 @@ class DiscreteModel:
     def output(x: np.ndarray) -> np.ndarray:
         """``e_y`` (m) of a state or batch of states."""
         return x[..., 3]
+
+
+#: Keys of a vehicle table (``[plant.vehicle]``, ``[controller.model]``): the Table 1
+#: parameters of :class:`VehicleParams` and the speed.
+VEHICLE_KEYS = ("c_f_n_per_rad", "c_r_n_per_rad", "l_f_m", "l_r_m", "mass_kg", "i_z_kg_m2", "speed_mps")
+
+
+def _non_negative(value, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise ModelError(f"{what} must be a finite non-negative number, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class ActuatorSpec:
+    """Steering actuator of the plant (``[plant.actuator]``).
+
+    Parameters
+    ----------
+    lag_s
+        Time constant of a first-order lag from the commanded to the applied road-wheel
+        angle, ``tau d(delta_a)/dt = delta_cmd - delta_a`` (s); 0 for none.
+    """
+
+    lag_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lag_s", _non_negative(self.lag_s, "actuator lag_s"))
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """e_y sensor of the plant (``[plant.sensor]``).
+
+    Parameters
+    ----------
+    e_y_noise_std_m
+        Standard deviation of white Gaussian noise added to the e_y the controller
+        receives (m); the plant's state is not affected.
+    seed
+        Seed of the noise's :func:`numpy.random.default_rng` (reproducible per run).
+    """
+
+    e_y_noise_std_m: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "e_y_noise_std_m", _non_negative(self.e_y_noise_std_m, "sensor e_y_noise_std_m"))
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ModelError(f"sensor seed must be a non-negative integer, got {self.seed!r}")
+
+    def noise(self, n_steps: int) -> np.ndarray:
+        """The noise of one run, one sample per step (m): the same for the same seed."""
+        if self.e_y_noise_std_m == 0:
+            return np.zeros(n_steps)
+        return np.random.default_rng(self.seed).normal(0.0, self.e_y_noise_std_m, n_steps)
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """The simulated vehicle, which need not be the controller's nominal model.
+
+    ``None`` fields default to the controller's: a scenario's ``[plant.vehicle]``
+    keys override the nominal ``[controller.model]`` ones, key by key.
+
+    Parameters
+    ----------
+    params
+        The plant's Table 1 parameters (``None``: the controller's nominal ones).
+    speed_mps
+        The plant's speed (m/s; ``None``: the controller's).
+    actuator, sensor
+        Steering lag and e_y noise.
+    """
+
+    params: VehicleParams | None = None
+    speed_mps: float | None = None
+    actuator: ActuatorSpec = field(default_factory=ActuatorSpec)
+    sensor: SensorSpec = field(default_factory=SensorSpec)
+
+    def __post_init__(self) -> None:
+        if self.params is not None and not isinstance(self.params, VehicleParams):
+            raise ModelError(f"plant params must be VehicleParams, got {type(self.params).__name__}")
+        if self.speed_mps is not None:
+            object.__setattr__(self, "speed_mps", _check_speed(self.speed_mps))
+
+    def resolve(self, nominal: VehicleParams, nominal_speed_mps: float) -> tuple[VehicleParams, float]:
+        """``(params, speed)`` of the plant given the controller's nominal ones."""
+        return (self.params or nominal, self.speed_mps or nominal_speed_mps)
+
+
+class DiscretePlant:
+    """The plant of a :class:`PlantSpec`: exact ZOH of Eq. (5) with actuator lag and disturbance inputs.
+
+    State ``[beta, r, dpsi_p, e_y]``, plus the applied angle ``delta_a`` when the
+    actuator has a lag (the lag is then part of the discretized system, so the
+    lagged angle is exact under the ZOH). Inputs per step: the command reaching
+    the plant, the curvature, and optionally the unknown disturbances
+    ``w = [delta_off (rad), M_zd (N m), F_y (N)]`` -- the steering offset added to
+    the applied road-wheel angle (column ``b_u``), the yaw moment (``b_mz``) and
+    the lateral force at the CG (``b_fy``) -- all held over the step.
+
+    Without lag and disturbances, :meth:`step` is :meth:`DiscreteModel.step` itself.
+    """
+
+    def __init__(self, params: VehicleParams, speed_mps: float, dt_s: float, lag_s: float = 0.0) -> None:
+        self.model = PathTrackingModel.at_speed(speed_mps, params)
+        self.base = self.model.discretize(dt_s)
+        self.dt_s, self.lag_s = float(dt_s), float(lag_s)
+        m = self.model
+        n = 4 if lag_s == 0 else 5
+        a = np.zeros((n, n))
+        a[:4, :4] = m.a
+        cols = np.zeros((n, 5))  # inputs: command, rho, delta_off, M_zd, F_y
+        cols[:4, 1], cols[:4, 2], cols[:4, 3], cols[:4, 4] = m.b_rho, m.b_u, m.b_mz, m.b_fy
+        if lag_s == 0:
+            cols[:4, 0] = m.b_u
+        else:
+            a[:4, 4] = m.b_u
+            a[4, 4] = -1.0 / lag_s
+            cols[4, 0] = 1.0 / lag_s
+        big = np.zeros((n + 5, n + 5))
+        big[:n, :n], big[:n, n:] = a, cols
+        phi = expm(big * dt_s)
+        self.n_states = n
+        self._full = np.vstack([phi[:n, :n].T, phi[:n, n:].T])  # z = [x, u, rho, w] -> x[k+1]
+        self._full.setflags(write=False)
+        self._lag_only = self._full[: n + 2]
+
+    def step(self, x: np.ndarray, delta_f: np.ndarray | float, rho: np.ndarray | float,
+             w: np.ndarray | None = None) -> np.ndarray:
+        """``x[k+1]`` for a state ``(n_states,)`` or batch ``(B, n_states)``; ``w`` of shape ``(..., 3)``."""
+        if self.n_states == 4 and w is None:
+            return self.base.step(x, delta_f, rho)
+        n = self.n_states
+        z = np.empty(np.shape(x)[:-1] + (n + (2 if w is None else 5),))
+        z[..., :n] = x
+        z[..., n] = delta_f
+        z[..., n + 1] = rho
+        if w is None:
+            return z @ self._lag_only
+        z[..., n + 2:] = w
+        return z @ self._full
