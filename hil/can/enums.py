@@ -29,6 +29,8 @@ class ControllerMode(IntEnum):
     MCDOB_PID = 2  #: modified CDOB + PID (Fig. 8 + Section 2.3.3)
     CDOB_PID = 3  #: standard CDOB + PID (Fig. 6)
     SMITH_PID = 4  #: Smith predictor + PID (baseline the paper does not have)
+    FSP_PID = 5  #: filtered Smith predictor + PID (docs/robustness.md)
+    RCDOB_PID = 6  #: robust modified CDOB + PID (docs/robustness.md)
     FAILSAFE = 14
 
 

@@ -13,17 +13,44 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from hil.errors import ConfigError
+
 __all__ = ["LateralController"]
 
 
 class LateralController(ABC):
-    """Base class of the PID, CDOB, modified CDOB and Smith-predictor controllers."""
+    """Base class of the PID, CDOB, modified CDOB, Smith-predictor, filtered-Smith and robust-CDOB controllers."""
 
     #: Short name used in scenario files, CSV columns and plots.
     name: str = "controller"
 
     dt_s: float
     batch_shape: tuple[int, ...]
+
+    #: Whether the controller has a loop-delay parameter (:meth:`set_delay_steps`).
+    has_delay_parameter: bool = False
+    #: A :class:`~hil.control.delay_estimator.DelayEstimator` fed by :meth:`observe_loop_delay`, or None.
+    delay_estimator = None
+
+    def observe_loop_delay(self, steps: np.ndarray | int) -> None:
+        """A measured round-trip delay (steps; negative: none), before this step's :meth:`update`.
+
+        A no-op unless a delay estimator is attached; then a changed estimate is
+        passed to :meth:`set_delay_steps` and applies from this step's update on.
+        """
+        est = self.delay_estimator
+        if est is not None and est.observe(steps):
+            self.set_delay_steps(est.estimate)
+
+    def set_delay_steps(self, delay_steps: np.ndarray | int) -> None:
+        """Assume a new round-trip delay (steps) from the next update on."""
+        raise ConfigError(f"controller {self.name!r} has no delay parameter")
+
+    def _reset_delay_estimate(self) -> None:
+        """Restart the attached estimator and return to the configured delay (for :meth:`reset`)."""
+        if self.delay_estimator is not None:
+            self.delay_estimator.reset()
+            self.set_delay_steps(self.delay_estimator.initial)
 
     @abstractmethod
     def reset(self) -> None:

@@ -80,6 +80,23 @@ class PidController(LateralController):
         self._ki_dt = self.ki * self.dt_s
         self._kd_gain = self.kd * self._d_gain
 
+    def frequency_response(self, omega_rad_s: np.ndarray) -> np.ndarray:
+        """Frequency response ``u / e`` of the linear part (no limits), one gain set.
+
+        ``C(w) = k_p + k_i dt / (1 - w) + k_d / (tau + dt) (1 - w) / (1 - p w)``,
+        ``w = e^{-j omega dt}``: the backward-Euler integral and filtered derivative of
+        :meth:`update`. Batched gains must be equal across the batch.
+        """
+        gains = []
+        for name, g in (("kp", self.kp), ("ki", self.ki), ("kd", self.kd)):
+            flat = np.ravel(g)
+            if flat.size and np.any(flat != flat[0]):
+                raise ConfigError(f"frequency_response needs one PID {name} for the whole batch")
+            gains.append(float(flat[0]) if flat.size else 0.0)
+        kp, ki, kd = gains
+        w = np.exp(-1j * np.asarray(omega_rad_s, dtype=float) * self.dt_s)
+        return kp + ki * self.dt_s / (1 - w) + kd * self._d_gain * (1 - w) / (1 - self._d_pole * w)
+
     def reset(self) -> None:
         self.integral = np.zeros(self.batch_shape)
         self.derivative = np.zeros(self.batch_shape)

@@ -5,7 +5,9 @@ Scenario files, the command line (``hil sim``, ``hil resim``, ``hil sweep``),
 table; a controller is added by adding one :class:`ControllerInfo` here.
 Every controller is a feedback PID (Eq. 9) with or without a delay
 compensator around it (Fig. 9), so ``build`` receives the PID, the nominal
-discrete model ``G_n`` and the Q filter (Eqs. 6-8) ready-made.
+discrete model ``G_n`` and the Q filter (Eqs. 6-8) ready-made; a predictor
+(``uses_delay``) also the options of :func:`hil.control.factory.make_controller`
+(robust filter spec, longest delay, curvature delay).
 """
 
 from __future__ import annotations
@@ -15,8 +17,8 @@ from dataclasses import dataclass
 
 from hil.errors import ConfigError
 
-__all__ = ["ControllerInfo", "CONTROLLERS", "CONTROLLER_NAMES", "CONTROLLER_LABELS", "controller_info",
-           "check_controller_name", "controller_help"]
+__all__ = ["ControllerInfo", "CONTROLLERS", "CONTROLLER_NAMES", "CONTROLLER_LABELS", "DELAY_CONTROLLERS",
+           "controller_info", "check_controller_name", "controller_help"]
 
 
 @dataclass(frozen=True)
@@ -34,11 +36,13 @@ class ControllerInfo:
     mode
         Name of its ``STEERING_CMD.MODE`` value (:class:`hil.can.enums.ControllerMode`).
     uses_delay
-        Whether it is told the nominal round-trip delay (a predictor).
+        Whether it is told the nominal round-trip delay (a predictor); only these take
+        an online delay estimate (``estimate_delay``).
     needs_model, needs_q
         Whether ``build`` needs the nominal model ``G_n`` / the Q filter.
     build
-        ``build(feedback, model, q_filter, known_delay_steps)`` -> the controller.
+        ``build(feedback, model, q_filter, known_delay_steps, **options)`` -> the controller;
+        ``options`` (``spec``, ``max_delay_steps``, ``curvature_delay_steps``) for predictors only.
     """
 
     name: str
@@ -67,10 +71,25 @@ def _modified_cdob(feedback, model, q_filter, known_delay_steps):
     return ModifiedCdob(feedback=feedback, model=model, q_filter=q_filter)
 
 
-def _smith(feedback, model, q_filter, known_delay_steps):
+def _smith(feedback, model, q_filter, known_delay_steps, *, max_delay_steps=None, **_):
     from hil.control.smith import SmithPredictor
 
-    return SmithPredictor(feedback=feedback, model=model, delay_steps=known_delay_steps)
+    return SmithPredictor(feedback=feedback, model=model, delay_steps=known_delay_steps,
+                          max_delay_steps=max_delay_steps)
+
+
+def _fsp(feedback, model, q_filter, known_delay_steps, *, spec, max_delay_steps=None, **_):
+    from hil.control.fsp import FilteredSmithPredictor
+
+    return FilteredSmithPredictor(feedback=feedback, model=model, delay_steps=known_delay_steps, spec=spec,
+                                  max_delay_steps=max_delay_steps)
+
+
+def _rcdob(feedback, model, q_filter, known_delay_steps, *, spec, max_delay_steps=None, curvature_delay_steps=0):
+    from hil.control.rcdob import RobustModifiedCdob
+
+    return RobustModifiedCdob(feedback=feedback, model=model, q_filter=q_filter, delay_steps=known_delay_steps,
+                              curvature_delay_steps=curvature_delay_steps, spec=spec, max_delay_steps=max_delay_steps)
 
 
 #: Every controller, in the order menus list them.
@@ -84,6 +103,12 @@ CONTROLLERS: dict[str, ControllerInfo] = {
                        needs_q=True),
         ControllerInfo("smith", "Smith predictor + PID (delay known)", "a Smith predictor told the nominal delay",
                        "SMITH_PID", _smith, uses_delay=True),
+        ControllerInfo("fsp_pid", "filtered Smith predictor + PID",
+                       "filtered Smith predictor for the integrating plant (docs/robustness.md)", "FSP_PID", _fsp,
+                       uses_delay=True),
+        ControllerInfo("rcdob_pid", "robust modified CDOB + PID",
+                       "the modified CDOB with a low-frequency correction from the real plant (docs/robustness.md)",
+                       "RCDOB_PID", _rcdob, uses_delay=True, needs_q=True),
     )
 }
 
@@ -92,6 +117,9 @@ CONTROLLER_NAMES: tuple[str, ...] = tuple(CONTROLLERS)
 
 #: Human-readable labels for plots and reports.
 CONTROLLER_LABELS: dict[str, str] = {n: c.label for n, c in CONTROLLERS.items()}
+
+#: Controllers with a loop-delay parameter: the ones ``estimate_delay`` applies to.
+DELAY_CONTROLLERS: tuple[str, ...] = tuple(n for n, c in CONTROLLERS.items() if c.uses_delay)
 
 
 def controller_info(name: str) -> ControllerInfo:
