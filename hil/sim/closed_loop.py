@@ -2,20 +2,30 @@
 
 Per step ``k`` (step ``dt``; signal flow of Fig. 9 with the delays of Fig. 5a):
 
-1. the plant's output ``e_y[k]`` goes to the ECU through the plant->ECU delay
-   (``delay_back_s``);
-2. the controller (the same object the ECU process runs, here with a batch
+1. the plant's output ``e_y[k]`` (plus the sensor's noise, if any) goes to the
+   ECU through the plant->ECU delay (``delay_back_s``);
+2. a controller with a delay estimator is first told the round trip the plant
+   would echo, ``D_k = b_k + f_(k - b_k - 1)`` (:mod:`hil.control.delay_estimator`);
+   then the controller (the same object the ECU process runs, here with a batch
    dimension) computes ``delta_f[k]`` from the delayed ``e_y`` and the path
    curvature it knows;
 3. the command reaches the plant through the ECU->plant delay
    (``delay_fwd_s``; the paper's input delay);
-4. the plant advances by the exact ZOH discretization of Eq. (5) with the
-   curvature at its own station ``s = V t``.
+4. the plant -- its own :class:`~hil.model.PlantSpec`, which need not be the
+   controller's nominal model -- advances by the exact ZOH step
+   (:class:`~hil.model.DiscretePlant`) with the curvature at its own station
+   ``s = V_plant t`` and the unknown disturbances at ``t = k dt``, held over the step.
 
-Runs are grouped by (controller, speed): one batched controller per group,
-each occupying a contiguous block of rows, so every numpy operation acts on a
-view of the whole block. Delays are any :class:`~hil.delay.DelayModel`;
-constant ones come from the run specifications.
+The controller knows the curvature at the vehicle's true station (as from
+localization) but schedules its gains and nominal model on its own speed
+``RunSpec.speed_mps``; a run lasts the path's length at the plant's speed plus
+the run-out.
+
+Runs are grouped by controller (name, speed, estimator): one batched controller
+per group, each occupying a contiguous block of rows, so every numpy operation
+acts on a view of the whole block; plants are grouped by their specification.
+Delays are any :class:`~hil.delay.DelayModel`; constant ones come from the run
+specifications.
 """
 
 from __future__ import annotations
@@ -26,10 +36,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hil.control.factory import ControllerConfig, check_controller_name, make_controller
-from hil.delay import ConstantDelay, DelayLine, DelayModel, check_delay_s
-from hil.errors import SimulationError
-from hil.model import PathTrackingModel
+from hil.control.factory import DELAY_CONTROLLERS, ControllerConfig, check_controller_name, make_controller
+from hil.delay import ConstantDelay, DelayLine, DelayModel, check_delay_s, delay_to_steps
+from hil.disturbance import Disturbance
+from hil.errors import ConfigError, SimulationError
+from hil.model import DiscretePlant, PathTrackingModel, PlantSpec
 from hil.sim.metrics import RunMetrics, run_metrics
 
 __all__ = ["RunSpec", "SimResult", "simulate"]
@@ -57,9 +68,16 @@ class RunSpec:
         ``"path"``: the controller knows the curvature at the current time from the
         path (the paper's "known disturbance"); ``"measured"``: it uses the
         curvature received with ``e_y`` (delayed like it).
+    plant
+        The simulated vehicle (default: the controller's nominal model and speed).
+    disturbance
+        Unknown disturbances acting on the plant (:mod:`hil.disturbance`).
     known_delay_steps
         Round-trip delay a predictor controller is told (steps); ``None``: the two
         constant delays in whole steps (a scenario's plan gives its nominal delay).
+        The estimate's start with ``estimate_delay``.
+    estimate_delay
+        Give the controller an online delay estimator (predictors only).
     """
 
     path: object
@@ -68,7 +86,10 @@ class RunSpec:
     delay_back_s: float = 0.0
     speed_mps: float = 10.0
     curvature_source: str = "path"
+    plant: PlantSpec = field(default_factory=PlantSpec)
+    disturbance: Disturbance | None = None
     known_delay_steps: int | None = None
+    estimate_delay: bool = False
 
     def __post_init__(self) -> None:
         check_controller_name(self.controller)
@@ -77,10 +98,24 @@ class RunSpec:
         PathTrackingModel.at_speed(self.speed_mps)  # validates the speed
         if self.curvature_source not in ("path", "measured"):
             raise SimulationError(f"curvature_source must be 'path' or 'measured', got {self.curvature_source!r}")
+        if not isinstance(self.plant, PlantSpec):
+            raise ConfigError(f"run plant must be a PlantSpec, got {type(self.plant).__name__}")
+        if self.disturbance is not None and not isinstance(self.disturbance, Disturbance):
+            raise ConfigError(f"run disturbance must be a Disturbance, got {type(self.disturbance).__name__}")
+        if self.known_delay_steps is not None and (isinstance(self.known_delay_steps, bool) or not isinstance(
+                self.known_delay_steps, (int, np.integer)) or self.known_delay_steps < 0):
+            raise ConfigError(f"known delay must be a non-negative whole number of steps, got {self.known_delay_steps!r}")
+        if self.estimate_delay and self.controller not in DELAY_CONTROLLERS:
+            raise ConfigError(f"controller {self.controller!r} has no delay parameter to estimate; "
+                              f"estimate_delay needs one of {', '.join(DELAY_CONTROLLERS)}")
+
+    @property
+    def plant_speed_mps(self) -> float:
+        return self.plant.speed_mps or self.speed_mps
 
     @property
     def duration_s(self) -> float:
-        return self.path.length_m / self.speed_mps
+        return self.path.length_m / self.plant_speed_mps
 
 
 @dataclass
@@ -108,10 +143,79 @@ class SimResult:
         return self.t_s[:n], self.e_y_m[i, :n], self.steer_rad[i, :n]
 
 
+
 @dataclass
 class _Group:
     rows: slice
     controller: object
+    estimating: bool
+
+
+@dataclass
+class _Plant:
+    rows: slice | np.ndarray
+    plant: DiscretePlant
+    disturbed: bool
+
+
+def _controller_key(r: RunSpec, back_steps: int) -> tuple:
+    b = back_steps if (r.controller == "rcdob_pid" and r.curvature_source == "path") else 0
+    return (r.controller, r.speed_mps, r.estimate_delay, b)
+
+
+def _groups(sruns: list[RunSpec], keys: list[tuple], config: ControllerConfig, known: np.ndarray) -> list[_Group]:
+    """One batched controller per run of equal keys (the rows are sorted by key)."""
+    groups, start, n = [], 0, len(sruns)
+    while start < n:
+        stop = start
+        while stop < n and keys[stop] == keys[start]:
+            stop += 1
+        name, speed, estimate, b = keys[start]
+        ctrl = make_controller(name, speed_mps=speed, config=config, known_delay_steps=known[start:stop],
+                               batch_shape=(stop - start,), estimate_delay=estimate, curvature_delay_steps=b)
+        groups.append(_Group(slice(start, stop), ctrl, estimate))
+        start = stop
+    return groups
+
+
+def _plants(sruns: list[RunSpec], config: ControllerConfig) -> list[_Plant]:
+    """One plant per distinct plant specification, over the rows that share it."""
+    blocks: dict[tuple, list[int]] = {}
+    for i, r in enumerate(sruns):
+        params, speed = r.plant.resolve(config.params, r.speed_mps)
+        disturbed = r.disturbance is not None and r.disturbance.active
+        blocks.setdefault((params, speed, r.plant.actuator.lag_s, disturbed), []).append(i)
+    out = []
+    for (params, speed, lag, disturbed), rows in blocks.items():
+        idx: slice | np.ndarray = np.asarray(rows)
+        if rows == list(range(rows[0], rows[-1] + 1)):
+            idx = slice(None) if len(blocks) == 1 else slice(rows[0], rows[-1] + 1)
+        out.append(_Plant(idx, DiscretePlant(params, speed, config.dt_s, lag), disturbed))
+    return out
+
+
+def _exogenous(sruns: list[RunSpec], t: np.ndarray, config: ControllerConfig):
+    """Curvature at each plant's station, disturbance inputs and sensor noise, per row and step."""
+    n_runs = len(sruns)
+    rho = np.empty((n_runs, t.size))
+    w = None
+    noise = None
+    for i, r in enumerate(sruns):
+        rho[i] = r.path.curvature_at(r.plant_speed_mps * t)
+        if r.disturbance is not None and r.disturbance.active:
+            w = np.zeros((n_runs, t.size, 3)) if w is None else w
+            w[i] = r.disturbance.inputs(t, r.plant.resolve(config.params, r.speed_mps)[0].mass_kg)
+        if r.plant.sensor.e_y_noise_std_m > 0:
+            noise = np.zeros((n_runs, t.size)) if noise is None else noise
+            noise[i] = r.plant.sensor.noise(t.size)
+    return rho, w, noise
+
+
+def _known_delay_steps(run: RunSpec, dt_s: float) -> int:
+    """The round trip a predictor in ``run`` is told (steps)."""
+    if run.known_delay_steps is not None:
+        return int(run.known_delay_steps)
+    return round(run.delay_fwd_s / dt_s) + round(run.delay_back_s / dt_s)
 
 
 def simulate(
@@ -136,10 +240,10 @@ def simulate(
     runs
         The runs; results keep their order.
     config
-        Controller configuration (step, gains, limits, Q filter, vehicle).
+        Controller configuration (step, gains, limits, Q filter, nominal vehicle).
     settle_s
-        Straight run-out simulated after each path's end (s); the stability
-        verdict looks at its last second (:func:`hil.sim.metrics.run_metrics`).
+        Straight run-out simulated after each path's end (s); the verdict looks
+        at its end (:func:`hil.sim.metrics.run_metrics`).
     divergence_bound_m
         A run whose ``|e_y|`` exceeds this is reported unstable (m).
     delay_fwd, delay_back
@@ -180,85 +284,29 @@ def simulate(
         raise SimulationError("no runs to simulate")
     dt = config.dt_s
     n_runs = len(runs)
-    order = sorted(range(n_runs), key=lambda i: (runs[i].controller, runs[i].speed_mps))
+    back0 = np.broadcast_to(delay_back.steps_at(0), (n_runs,)) if delay_back is not None else \
+        [delay_to_steps(r.delay_back_s, dt, "plant->ECU delay") for r in runs]
+    keys = [_controller_key(r, int(b)) for r, b in zip(runs, back0)]
+    order = sorted(range(n_runs), key=lambda i: (keys[i][0], keys[i][1], keys[i][2], keys[i][3]))
     inverse = np.argsort(order)
     sruns = [runs[i] for i in order]
 
     n_steps = np.array([math.ceil(round((r.duration_s + settle_s) / dt, 6)) for r in sruns], dtype=np.int64)
-    n_max = int(n_steps.max())
-    t = np.arange(n_max) * dt
-    speeds = np.array([r.speed_mps for r in sruns])
-    rho = np.empty((n_runs, n_max))
-    for i, r in enumerate(sruns):
-        rho[i] = r.path.curvature_at(speeds[i] * t)
-
+    t = np.arange(int(n_steps.max())) * dt
     fwd = delay_fwd or ConstantDelay([r.delay_fwd_s for r in sruns], dt, "ECU->plant delay")
     back = delay_back or ConstantDelay([r.delay_back_s for r in sruns], dt, "plant->ECU delay")
-    if delay_fwd is not None or delay_back is not None:  # user models are in the caller's order
-        fwd = _Reordered(fwd, order) if delay_fwd is not None else fwd
-        back = _Reordered(back, order) if delay_back is not None else back
+    fwd = _Reordered(fwd, order) if delay_fwd is not None else fwd
+    back = _Reordered(back, order) if delay_back is not None else back
     rho_delay = back if delay_rho is None else _Reordered(delay_rho, order)
-    fwd_line = DelayLine((n_runs,), fwd.max_steps)
-    back_line = DelayLine((n_runs,), back.max_steps)
-    rho_line = DelayLine((n_runs,), rho_delay.max_steps)
-    measured_rho = np.array([r.curvature_source == "measured" for r in sruns])
+    known = np.array([_known_delay_steps(r, dt) for r in sruns], dtype=np.int64)
+    groups = _groups(sruns, [keys[i] for i in order], config, known)
+    plants = _plants(sruns, config)
+    rho, w, noise = _exogenous(sruns, t, config)
+    measured = np.array([r.curvature_source == "measured" for r in sruns])
+    states, steer = _loop(groups, plants, rho, w, noise, measured, (fwd, back, rho_delay),
+                          measurement_quantizer, command_quantizer, progress, controller_start_step)
 
-    groups: list[_Group] = []
-    start = 0
-    while start < n_runs:
-        key = (sruns[start].controller, sruns[start].speed_mps)
-        stop = start
-        while stop < n_runs and (sruns[stop].controller, sruns[stop].speed_mps) == key:
-            stop += 1
-        known = np.array([_known_delay_steps(r, dt) for r in sruns[start:stop]], dtype=np.int64)
-        ctrl = make_controller(
-            key[0], speed_mps=key[1], config=config, known_delay_steps=known, batch_shape=(stop - start,)
-        )
-        groups.append(_Group(slice(start, stop), ctrl))
-        start = stop
-    # One plant block per speed (runs are sorted by controller, then speed; merge equal speeds
-    # that are contiguous, which they are when every run shares one speed).
-    plants: list[tuple[slice, object]] = []
-    for g in groups:
-        v = sruns[g.rows.start].speed_mps
-        if plants and sruns[plants[-1][0].start].speed_mps == v and plants[-1][0].stop == g.rows.start:
-            plants[-1] = (slice(plants[-1][0].start, g.rows.stop), plants[-1][1])
-        else:
-            plants.append((g.rows, PathTrackingModel.at_speed(v, config.params).discretize(dt)))
-
-    if len(plants) == 1:
-        plants = [(slice(None), plants[0][1])]  # a plain view of every row
-    x = np.zeros((n_runs, 4))
-    u = np.zeros(n_runs)
-    states = np.empty((n_runs, n_max, 4))
-    steer = np.empty((n_runs, n_max))
-    report_every = max(1, n_max // 50)
-    any_measured = bool(measured_rho.any())
-    with np.errstate(over="ignore", invalid="ignore"):
-        for k in range(n_max):
-            states[:, k] = x
-            rho_k = rho[:, k]
-            y_sent = x[:, 3] if measurement_quantizer is None else measurement_quantizer(x[:, 3])
-            y_meas = back_line.push_and_read(y_sent, back.steps_at(k))
-            rho_ctrl = rho_k
-            if any_measured:
-                rho_ctrl = np.where(measured_rho, rho_line.push_and_read(rho_k, rho_delay.steps_at(k)), rho_k)
-            if k >= controller_start_step:
-                for g in groups:
-                    u[g.rows] = g.controller.update(y_meas[g.rows], rho_ctrl[g.rows])
-            steer[:, k] = u
-            u_sent = u if command_quantizer is None else command_quantizer(u)
-            u_plant = fwd_line.push_and_read(u_sent, fwd.steps_at(k))
-            for r, plant in plants:
-                x[r] = plant.step(x[r], u_plant[r], rho_k[r])
-            if progress is not None and k % report_every == 0:
-                progress(k / n_max)
-    if progress is not None:
-        progress(1.0)
-
-    states = states[inverse]
-    steer = steer[inverse]
-    n_steps = n_steps[inverse]
+    states, steer, n_steps = states[inverse], steer[inverse], n_steps[inverse]
     e_y = states[:, :, 3]
     result = SimResult(runs=runs, dt_s=dt, t_s=t, e_y_m=e_y, steer_rad=steer, states=states, n_steps=n_steps)
     result.metrics = [
@@ -268,11 +316,60 @@ def simulate(
     return result
 
 
-def _known_delay_steps(run: RunSpec, dt_s: float) -> int:
-    """The round trip a predictor in ``run`` is told (steps)."""
-    if run.known_delay_steps is not None:
-        return int(run.known_delay_steps)
-    return round(run.delay_fwd_s / dt_s) + round(run.delay_back_s / dt_s)
+def _loop(groups, plants, rho, w, noise, measured, delays, measurement_quantizer, command_quantizer, progress,
+          start_step=0):
+    """The per-step loop of :func:`simulate` over rows in group order; ``delays = (fwd, back, rho)``."""
+    fwd, back, rho_delay = delays
+    n_runs, n_max = rho.shape
+    width = max(p.plant.n_states for p in plants)
+    fwd_line = DelayLine((n_runs,), fwd.max_steps)
+    back_line = DelayLine((n_runs,), back.max_steps)
+    rho_line = DelayLine((n_runs,), rho_delay.max_steps)
+    estimating = any(g.estimating for g in groups)
+    f_hist = np.zeros((n_runs, n_max), dtype=np.int64) if estimating else None
+    rows = np.arange(n_runs)
+    any_measured = bool(measured.any())
+    x = np.zeros((n_runs, width))
+    u = np.zeros(n_runs)
+    states = np.empty((n_runs, n_max, 4))
+    steer = np.empty((n_runs, n_max))
+    report_every = max(1, n_max // 50)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for k in range(n_max):
+            states[:, k] = x[:, :4]
+            rho_k = rho[:, k]
+            b_k = back.steps_at(k)
+            y_sent = x[:, 3] if noise is None else x[:, 3] + noise[:, k]
+            y_sent = y_sent if measurement_quantizer is None else measurement_quantizer(y_sent)
+            y_meas = back_line.push_and_read(y_sent, b_k)
+            rho_ctrl = rho_k
+            if any_measured:
+                rho_ctrl = np.where(measured, rho_line.push_and_read(rho_k, rho_delay.steps_at(k)), rho_k)
+            f_k = fwd.steps_at(k)
+            if estimating:
+                f_hist[:, k] = f_k
+                j = k - b_k - 1
+                loop_delay = np.where(j >= 0, b_k + f_hist[rows, np.maximum(j, 0)], -1)
+            for g in groups if k >= start_step else ():
+                if g.estimating:
+                    g.controller.observe_loop_delay(loop_delay[g.rows])
+                u[g.rows] = g.controller.update(y_meas[g.rows], rho_ctrl[g.rows])
+            steer[:, k] = u
+            u_sent = u if command_quantizer is None else command_quantizer(u)
+            u_plant = fwd_line.push_and_read(u_sent, f_k)
+            for p in plants:
+                r, n = p.rows, p.plant.n_states
+                xs = x[r] if n == width else x[r, :n]
+                new = p.plant.step(xs, u_plant[r], rho_k[r], w[r, k] if p.disturbed else None)
+                if n == width:
+                    x[r] = new
+                else:
+                    x[r, :n] = new
+            if progress is not None and k % report_every == 0:
+                progress(k / n_max)
+    if progress is not None:
+        progress(1.0)
+    return states, steer
 
 
 class _Reordered(DelayModel):

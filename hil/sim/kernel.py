@@ -28,7 +28,7 @@ import numpy as np
 from hil.control.factory import ControllerConfig, make_controller
 from hil.delay import ConstantDelay, DelayModel
 from hil.errors import SimulationError
-from hil.model import PathTrackingModel
+from hil.model import PathTrackingModel, PlantSpec
 from hil.sim import kernel_pack as kp
 from hil.sim.kernel_lib import kernel_unavailable_reason, load_kernel
 from hil.sim.metrics import run_metrics
@@ -53,6 +53,9 @@ def unsupported_reason(runs, measurement_quantizer=None, command_quantizer=None)
     for r in runs:
         if r.controller not in kp.PACKERS:
             return f"the simulator kernel has no step for controller {r.controller!r}"
+        disturbed = getattr(r, "disturbance", None) is not None and r.disturbance.active
+        if disturbed or getattr(r, "estimate_delay", False) or getattr(r, "plant", PlantSpec()) != PlantSpec():
+            return "the simulator kernel has no plant other than the model, disturbance or delay estimate (issue 8)"
     for q in (measurement_quantizer, command_quantizer):
         if kp.pack_quantizer(q) is None:
             return "a quantizer is an opaque function (the kernel takes hil.quantize.UniformQuantizer)"
