@@ -1,7 +1,8 @@
-"""``hil sim``: the offline simulator — the paper's matrix or one scenario file.
+"""``hil sim``: the offline simulator — the paper's matrix, the robustness matrix or one scenario file.
 
-    hil sim --paper --out out/paper          # Figs. 12-17, results.csv, summary
-    hil sim rig/scenarios/slc_cdob_pid.toml   # one scenario
+    hil sim --paper --out out/paper              # Figs. 12-17, results.csv, summary
+    hil sim --robustness --out out/robustness    # every controller x every fault: robustness.csv, figures
+    hil sim rig/scenarios/slc_cdob_pid.toml       # one scenario
 """
 
 from __future__ import annotations
@@ -25,6 +26,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", nargs="?", help="scenario TOML file (omit with --paper)")
     p.add_argument("--paper", action="store_true", help="run the paper's matrix: 3 paths x 5 delays x {CDOB+PID, PID}")
+    p.add_argument("--robustness", action="store_true",
+                   help="run every controller x every fault (SLC, 10 m/s, 0.1 s input delay, 20 s; docs/robustness.md)")
+    p.add_argument("--controller", action="append", default=None, metavar="NAME",
+                   help="with --robustness: only this controller (repeatable; predictors with and without the "
+                        "delay estimate)")
+    p.add_argument("--fault", action="append", default=None, metavar="NAME",
+                   help="with --robustness: only this fault (repeatable)")
     p.add_argument("--out", type=FsPath, default=None, help="output folder (default out/paper or out/sim/<name>)")
     p.add_argument("--delay-at", choices=("input", "output", "both"), default="input",
                    help="where the matrix's delay sits: ECU->plant input (Fig. 5a, default), plant->ECU, or both")
@@ -36,11 +44,74 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.paper == bool(args.scenario):
-        raise ConfigError("give either --paper or one scenario file")
+    if args.paper + args.robustness + bool(args.scenario) != 1:
+        raise ConfigError("give exactly one of --paper, --robustness or a scenario file")
+    if (args.controller or args.fault) and not args.robustness:
+        raise ConfigError("--controller and --fault select rows and columns of --robustness")
     if args.paper:
         return _run_paper(args)
+    if args.robustness:
+        return _run_robustness(args)
     return _run_scenario(args)
+
+
+def _selection(args: argparse.Namespace):
+    from hil.control.factory import DELAY_CONTROLLERS, check_controller_name
+    from hil.sim.robustness import CONTROLLERS, FAULTS
+
+    rows = CONTROLLERS
+    if args.controller:
+        names = [check_controller_name(n) for n in dict.fromkeys(args.controller)]
+        rows = tuple((n, e) for n in names for e in ((False, True) if n in DELAY_CONTROLLERS else (False,)))
+    faults = FAULTS
+    if args.fault:
+        known = {f.name: f for f in FAULTS}
+        bad = [n for n in args.fault if n not in known]
+        if bad:
+            raise ConfigError(f"unknown fault {bad[0]!r}; choose from {', '.join(known)}")
+        faults = tuple(known[n] for n in dict.fromkeys(args.fault))
+    return rows, faults
+
+
+def _run_robustness(args: argparse.Namespace) -> int:
+    from hil.sim.robustness import (
+        ROBUSTNESS_COLUMNS,
+        goal_report,
+        run_estimator_study,
+        run_robustness,
+        table_text,
+        write_robustness_csv,
+    )
+
+    rows_sel, faults = _selection(args)
+    out = args.out or FsPath("out/robustness")
+    out.mkdir(parents=True, exist_ok=True)
+    matrix = run_robustness(controllers=rows_sel, faults=faults,
+                            progress=Progress(f"simulating {len(rows_sel) * len(faults)} runs"))
+    rows = matrix.rows()
+    write_robustness_csv(rows, out / "robustness.csv")
+    files = [out / "robustness.csv"]
+    if not (args.controller or args.fault):
+        study = run_estimator_study(progress=Progress("estimator study (true 0.15 s, 0.1 s configured)"))
+        write_robustness_csv(study, out / "estimator.csv", ("controller", "estimate_delay", "delay_uncertainty")
+                             + ROBUSTNESS_COLUMNS[2:])
+        files.append(out / "estimator.csv")
+    if not args.no_plots:
+        from hil.sim.robustness_plots import plot_robustness_table, plot_robustness_traces
+
+        files += [plot_robustness_table(matrix, out), plot_robustness_traces(matrix, out)]
+    print(table_text(rows))
+    if any(r["controller"] == "cdob_pid" and r["fault"] == "none" for r in rows):
+        print("\ngoals (max |e_y| <= 0.2 m and |e_y end| <= 5 mm under every fault, stable, "
+              "no-fault max |e_y| <= the modified CDOB's):")
+        for g in goal_report(rows):
+            print(f"  {g['row']:<18} worst max|e_y| {g['worst_max_abs_ey_m']:.3g} m ({g['worst_fault']}), "
+                  f"worst |end| {1e3 * g['worst_abs_e_y_end_m']:.3g} mm, no fault {g['none_max_abs_ey_m']:.3g} m: "
+                  f"{'MET' if g['meets_goals'] else 'not met'}")
+    print("\nwrote:")
+    for f in files:
+        print(f"  {f}")
+    return 0
 
 
 def _run_paper(args: argparse.Namespace) -> int:

@@ -16,7 +16,8 @@ measurement and ``f_m`` the ECU->plant delay of the command in force at plant
 step ``m``; before the first echo there is no sample (pass a negative value).
 
 The statistic. The midhinge of the last ``window_steps`` samples,
-``(Q1 + Q3) / 2`` rounded half up, from a histogram of integer delays: it
+``(Q1 + Q3) / 2`` rounded half up, with ``Q1``, ``Q3`` the order statistics
+``x_(ceil(n/4))``, ``x_(ceil(3n/4))`` of the ``n`` samples in the window: it
 ignores up to a quarter of outliers on each side (a burst of late frames, a
 lost echo), is exact for a constant delay, and gives the centre of a delay that
 switches between two values (0.08 <-> 0.12 s: 0.1 s) where a median would jump
@@ -29,7 +30,7 @@ step of jitter).
 Bounds. Samples outside ``[0, max_steps]`` are not counted (a forged or
 wrapped counter cannot move the estimate) but are tallied in
 :attr:`DelayEstimator.rejected`; the estimate lies in ``[0, max_steps]``;
-memory is ``window_steps + max_steps + 1`` integers per run.
+memory is ``window_steps`` integers per run.
 """
 
 from __future__ import annotations
@@ -90,49 +91,44 @@ class DelayEstimator:
         self.reset()
 
     def reset(self) -> None:
-        n = int(np.prod(self.batch_shape, dtype=np.int64))
         self.estimate = self.initial.copy()
         self.rejected = np.zeros(self.batch_shape, dtype=np.int64)
-        self._counts = np.zeros((n, self.spec.max_steps + 1), dtype=np.int64)
-        self._ring = np.full((n, self.spec.window_steps), -1, dtype=np.int64)
-        self._rows = np.arange(n)
+        self._ring = np.full(self.batch_shape + (self.spec.window_steps,), -1, dtype=np.int64)
         self._k = 0
 
     @property
     def samples(self) -> np.ndarray:
         """Samples in the window per run."""
-        return self._counts.sum(axis=1).reshape(self.batch_shape)
+        return np.count_nonzero(self._ring >= 0, axis=-1)
 
     def observe(self, steps: np.ndarray | int) -> bool:
         """Add one measured round trip per run (negative: none this step); True if the estimate changed."""
-        s = np.ravel(np.broadcast_to(np.asarray(steps, dtype=np.int64), self.batch_shape))
-        valid = (s >= 0) & (s <= self.spec.max_steps)
-        self.rejected += (s > self.spec.max_steps).reshape(self.batch_shape)
-        slot = self._k % self.spec.window_steps
-        old = self._ring[:, slot]
-        out = old >= 0
-        self._counts[self._rows[out], old[out]] -= 1
-        new = np.where(valid, s, -1)
-        self._ring[:, slot] = new
-        self._counts[self._rows[valid], new[valid]] += 1
+        s = np.asarray(steps, dtype=np.int64)
+        high = s > self.spec.max_steps
+        if np.any(high):
+            self.rejected = self.rejected + high
+            s = np.where(high, -1, s)
+        self._ring[..., self._k % self.spec.window_steps] = s
         self._k += 1
         if self._k % self.spec.update_every_steps:
             return False
         return self._update()
 
     def _update(self) -> bool:
-        cum = np.cumsum(self._counts, axis=1)
-        total = cum[:, -1]
-        ready = total >= self.spec.min_samples
+        ring = self._ring.reshape(-1, self.spec.window_steps)
+        ordered = np.sort(np.maximum(ring, -1), axis=1)  # the negatives (no sample) first
+        n = np.count_nonzero(ordered >= 0, axis=1)
+        ready = n >= self.spec.min_samples
         if not ready.any():
             return False
-        q1 = np.argmax(4 * cum >= total[:, None], axis=1)      # smallest d with F(d) >= 1/4
-        q3 = np.argmax(4 * cum >= 3 * total[:, None], axis=1)  # smallest d with F(d) >= 3/4
+        first = self.spec.window_steps - n  # index of the smallest sample
+        rows = np.arange(ring.shape[0])
+        q1 = ordered[rows, np.minimum(first + (n + 3) // 4 - 1, self.spec.window_steps - 1)]
+        q3 = ordered[rows, np.minimum(first + (3 * n + 3) // 4 - 1, self.spec.window_steps - 1)]
         mid = (q1 + q3 + 1) // 2
         cur = self.estimate.reshape(-1)
         move = ready & (np.abs(mid - cur) >= max(self.spec.hysteresis_steps, 1))
         if not move.any():
             return False
-        cur = np.where(move, mid, cur)
-        self.estimate = cur.reshape(self.batch_shape)
+        self.estimate = np.where(move, mid, cur).reshape(self.batch_shape)
         return True

@@ -124,7 +124,7 @@ def make_controller(
     q = QFilter(config.dt_s, config.q_spec, batch_shape=batch_shape) if info.needs_q else None
     options = {}
     if info.uses_delay:
-        options = {"spec": config.robust,
+        options = {"spec": config.robust.with_estimator() if estimate_delay else config.robust,
                    "max_delay_steps": config.delay_estimator.max_steps if estimate_delay else None,
                    "curvature_delay_steps": curvature_delay_steps}
     ctrl = info.build(pid, model, q, known_delay_steps, **options)

@@ -16,8 +16,9 @@ operation:
   what a filter designed with the new numerator would have given had it run
   from the start (the property the online delay estimate relies on).
 * :class:`History` -- the last ``length`` samples of a signal and their dot
-  product with a numerator, ``y[k] = sum_i b_i q[k-i]``, summed in increasing
-  ``i`` (numpy's ``einsum`` over the last axis; any order agrees to rounding).
+  product with a numerator, ``y[k] = sum_i b_i q[k-i]`` (numpy's ``matmul`` /
+  ``einsum`` over the last axis; any summation order agrees to rounding, which
+  the tests bound against ``scipy.signal.lfilter``).
 
 ``b(w) / a(w) x`` is then ``History.dot(b)`` after pushing ``AllPole(a)``'s output.
 """
@@ -49,6 +50,8 @@ def poly_divide_exact(num: Sequence[float], den: Sequence[float], *, what: str) 
 class AllPole:
     """``q = x / a(w)``, ``a[0] = 1``, one run or a batch (``a`` shared by every run).
 
+    ``q[k] = x[k] - sum_(i >= 1) a_i q[k-i]``, the sum by :meth:`History.dot`.
+
     Parameters
     ----------
     a
@@ -63,18 +66,15 @@ class AllPole:
             raise ValueError(f"all-pole denominator must be 1-D with a[0] = 1, got {a!r}")
         self.a = a
         self.batch_shape = tuple(batch_shape)
-        self._a = [float(v) for v in a[1:]]
-        self.reset()
+        self._tail = np.ascontiguousarray(a[1:])
+        self._past = History(max(1, a.size - 1), self.batch_shape)
 
     def reset(self) -> None:
-        self._past = [np.zeros(self.batch_shape) for _ in self._a]  # q[k-1], q[k-2], ...
+        self._past.reset()
 
     def update(self, x: np.ndarray | float) -> np.ndarray:
-        q = np.asarray(x, dtype=float)
-        for ai, qi in zip(self._a, self._past):
-            q = q - ai * qi
-        if self._past:
-            self._past = [q] + self._past[:-1]
+        q = np.asarray(x, dtype=float) - self._past.dot(self._tail) if self._tail.size else np.asarray(x, float)
+        self._past.push(q)
         return q
 
 
@@ -117,4 +117,5 @@ class History:
         n = b.shape[-1]
         if n > self.length:
             raise ValueError(f"numerator of {n} taps exceeds the history of {self.length}")
-        return np.einsum("...i,...i->...", self.window(n), b)
+        window = self.window(n)
+        return window @ b if b.ndim == 1 else np.einsum("...i,...i->...", window, b)

@@ -59,7 +59,7 @@ of disturbances.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -100,26 +100,39 @@ class RobustFilterSpec:
         ``m``, the order of ``D_f = (1 - alpha w)^m``; ``F`` rolls off with relative
         degree ``m - 2`` (so at least 3).
     delay_uncertainty
-        ``kappa`` of Eq. (R5): the relative error of the delay the loop must tolerate.
-        0.5 covers the fault set of :mod:`hil.sim.robustness` (delays 0.05-0.15 s
-        around a configured 0.1 s).
+        ``kappa`` of Eq. (R5): the relative error of the configured delay the loop must
+        tolerate. 0.5 covers the fault set of :mod:`hil.sim.robustness` (delays
+        0.05-0.15 s around a configured 0.1 s).
+    estimated_delay_uncertainty
+        ``kappa`` when an online delay estimate keeps the predictor's delay centred
+        (:meth:`with_estimator`): only the jitter around the estimate is left. 0.2
+        covers the fault set's jitter: the alternating delay is +-20 % of its centre,
+        and the uniform per-frame delay, held back by the gateway's in-order rule,
+        lies within -20 %/+8 % of its midhinge (0.111-0.150 s around 0.139 s).
     time_constant_s
         ``T_f`` (s) given directly instead of by Eq. (R5).
     """
 
     order: int = 3
     delay_uncertainty: float = 0.5
+    estimated_delay_uncertainty: float = 0.2
     time_constant_s: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.order, int) or self.order < 3:
             raise ConfigError(f"robust filter order must be an integer >= 3, got {self.order!r}")
-        k = self.delay_uncertainty
-        if not isinstance(k, (int, float)) or not math.isfinite(k) or k <= 0:
-            raise ConfigError(f"robust filter delay_uncertainty must be a positive fraction, got {k!r}")
+        for name in ("delay_uncertainty", "estimated_delay_uncertainty"):
+            k = getattr(self, name)
+            if isinstance(k, bool) or not isinstance(k, (int, float)) or not math.isfinite(k) or k <= 0:
+                raise ConfigError(f"robust filter {name} must be a positive fraction, got {k!r}")
         t = self.time_constant_s
         if t is not None and (not isinstance(t, (int, float)) or not math.isfinite(t) or t <= 0):
             raise ConfigError(f"robust filter time_constant_s must be a positive number of seconds, got {t!r}")
+
+
+    def with_estimator(self) -> "RobustFilterSpec":
+        """The spec a predictor with an online delay estimate is designed with (``kappa`` = the estimated one)."""
+        return replace(self, delay_uncertainty=self.estimated_delay_uncertainty)
 
 
 def deintegrated_model(model: DiscreteModel, column: str = "u") -> tuple[np.ndarray, np.ndarray]:

@@ -6,16 +6,16 @@ run-out, where a stable loop has nothing left to do but decay:
 ``unstable``
     a non-finite sample, ``|e_y|`` beyond the divergence bound anywhere (the runs
     that lose stability leave the path by metres), or, over the last
-    ``window_s``, an envelope that grows (second half over first half
-    ``> GROWTH_RATIO``) or a drift that does not decay (no oscillation, ratio
-    ``>= DECAY_RATIO``);
+    ``window_s``, an envelope that grows (second half over first half,
+    ``ratio > GROWTH_RATIO``) or a drift that hardly shrinks (no oscillation,
+    ``ratio >= DRIFT_RATIO``: a ramp has ratio 1);
 ``limit_cycle``
-    over the last ``window_s``, an oscillation (at least :data:`MIN_EXTREMA`
-    alternating extrema in the second half) whose amplitude neither decays nor
-    grows: ``DECAY_RATIO <= ratio <= GROWTH_RATIO``;
+    an oscillation (at least :data:`MIN_EXTREMA` extrema in the window) whose
+    amplitude neither decays nor grows: ``DECAY_RATIO <= ratio <= GROWTH_RATIO``;
 ``stable``
-    otherwise: the envelope shrinks (``ratio < DECAY_RATIO``) or is below
-    :data:`FLOOR_M` (rounding, quantization).
+    otherwise: the envelope is below :data:`FLOOR_M` (rounding, quantization),
+    shrinks (``ratio < DECAY_RATIO``), or the end converges without oscillating
+    (``ratio < DRIFT_RATIO``: a time constant under 9.5 s).
 
 The envelope of each half is its peak-to-peak ``e_y`` (an oscillation about a
 constant offset counts as an oscillation, a settled offset as settled; the
@@ -42,7 +42,9 @@ WINDOW_S = 2.0
 DECAY_RATIO = 0.5
 #: ... and above which it is growing.
 GROWTH_RATIO = 2.0
-#: Extrema in the second half that make a non-decaying response an oscillation.
+#: A non-oscillating end whose envelope shrinks by less than this per half is a drift.
+DRIFT_RATIO = 0.9
+#: Extrema in the window that make a non-decaying response an oscillation.
 MIN_EXTREMA = 4
 #: Peak-to-peak envelope (m) below which the end of a run counts as settled.
 FLOOR_M = 1e-5
@@ -93,9 +95,11 @@ def verdict(e_y_m: np.ndarray, dt_s: float, *, divergence_bound_m: float, window
     ratio = a2 / a1 if a1 > 0 else np.inf
     if ratio < DECAY_RATIO:
         return "stable"
-    if ratio > GROWTH_RATIO or _extrema(second) < MIN_EXTREMA:
+    if ratio > GROWTH_RATIO:
         return "unstable"
-    return "limit_cycle"
+    if _extrema(tail) >= MIN_EXTREMA:
+        return "limit_cycle"
+    return "stable" if ratio < DRIFT_RATIO else "unstable"
 
 
 def run_metrics(e_y_m: np.ndarray, steer_rad: np.ndarray, dt_s: float, *, divergence_bound_m: float,

@@ -1,0 +1,268 @@
+"""The robustness matrix: every controller x a set of faults the paper's method does not face.
+
+The setting is the paper's HIL case: single lane change, 10 m/s, 0.1 s input
+delay (configured in every controller that takes a delay), 20 s runs (the path
+takes 11.02 s, the rest is straight run-out). The faults are data
+(:data:`FAULTS`): the plant differs from the nominal model, an unknown
+disturbance acts, or the delay is not the configured 0.1 s.
+
+Time-varying delays follow the rig gateway's per-frame rule
+(:mod:`hil.rig.gateway`): the command frame sent at step ``i`` draws a delay
+``d_i``, is released at ``r_i = max(i + round(d_i / dt), r_(i-1))`` (never
+before the previous frame of its ID), and the plant applies the newest frame
+released, so at plant step ``m`` the delay is ``m - max{i : r_i <= m}``
+(:class:`FrameDelay`). Under that rule a uniform 0.05-0.15 s per-frame delay is
+held back by the in-order rule to 0.111-0.150 s (median 0.139 s). The draws
+are seeded; they are not the gateway's own sequence (the gateway also draws
+for the heartbeats it forwards).
+
+``hil sim --robustness --out DIR`` writes ``DIR/robustness.csv`` (one row per
+run) and the figures of :mod:`hil.sim.robustness_plots`.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path as FsPath
+
+import numpy as np
+
+from hil.control.factory import ControllerConfig
+from hil.delay import DelayModel
+from hil.disturbance import Constant, Disturbance, Step
+from hil.errors import ConfigError, SimulationError
+from hil.model import TABLE1, PlantSpec
+from hil.sim.closed_loop import ProgressFn, RunSpec, SimResult, simulate
+
+__all__ = [
+    "FrameDelay", "AlternatingDelay", "UniformDelay", "Fault", "FAULTS", "CONTROLLERS", "GOALS",
+    "RobustnessMatrix", "run_robustness", "run_estimator_study", "write_robustness_csv", "goal_report",
+    "table_text", "row_label",
+    "ROBUSTNESS_COLUMNS",
+]
+
+#: Run length (s), speed (m/s), configured input delay (s) and path of the matrix.
+RUN_S, SPEED_MPS, CONFIGURED_DELAY_S, PATH = 20.0, 10.0, 0.1, "single_lane_change"
+
+
+class FrameDelay(DelayModel):
+    """Per-frame delays under the gateway's release rule, as a per-step :class:`~hil.delay.DelayModel`.
+
+    Parameters
+    ----------
+    frame_steps
+        Delay in steps of the frame sent at each step, shape ``(n,)`` or ``(B, n)``.
+    """
+
+    def __init__(self, frame_steps: np.ndarray) -> None:
+        d = np.atleast_2d(np.asarray(frame_steps, dtype=np.int64))
+        if np.any(d < 0):
+            raise ConfigError("frame delays must not be negative")
+        n = d.shape[-1]
+        release = np.maximum.accumulate(np.arange(n) + d, axis=-1)
+        m = np.arange(n)
+        newest = np.stack([np.searchsorted(r, m, side="right") - 1 for r in release])
+        self.table = m - newest  # m + 1 where nothing is released yet: the plant holds its initial 0
+        self._max = int(self.table.max(initial=0))
+
+    def steps_at(self, k: int) -> np.ndarray:
+        if k >= self.table.shape[-1]:
+            raise SimulationError(f"frame delays cover {self.table.shape[-1]} steps, step {k} asked for")
+        return self.table[:, k]
+
+    @property
+    def max_steps(self) -> int:
+        return self._max
+
+
+@dataclass(frozen=True)
+class AlternatingDelay:
+    """``low_s`` for ``t`` in ``[0, period)``, ``high_s`` in ``[period, 2 period)``, and so on."""
+
+    low_s: float
+    high_s: float
+    period_s: float
+
+    def frame_delays_s(self, n: int, dt_s: float) -> np.ndarray:
+        t = np.arange(n) * dt_s
+        return np.where(np.floor(t / self.period_s + 1e-9) % 2 == 0, self.low_s, self.high_s)
+
+
+@dataclass(frozen=True)
+class UniformDelay:
+    """``d ~ U[min_s, max_s]`` per frame, seeded."""
+
+    min_s: float
+    max_s: float
+    seed: int = 0
+
+    def frame_delays_s(self, n: int, dt_s: float) -> np.ndarray:
+        return np.random.default_rng(self.seed).uniform(self.min_s, self.max_s, n)
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One column of the matrix: what differs from the nominal case.
+
+    ``delay_s`` is the true constant input delay unless ``frame_delay`` gives a
+    time-varying one; the controllers are always told :data:`CONFIGURED_DELAY_S`.
+    """
+
+    name: str
+    label: str
+    plant: PlantSpec = field(default_factory=PlantSpec)
+    disturbance: Disturbance | None = None
+    delay_s: float = CONFIGURED_DELAY_S
+    frame_delay: AlternatingDelay | UniformDelay | None = None
+
+    def frame_steps(self, n: int, dt_s: float) -> np.ndarray:
+        d = self.frame_delay.frame_delays_s(n, dt_s) if self.frame_delay else np.full(n, self.delay_s)
+        return np.rint(d / dt_s).astype(np.int64)  # round half to even, as the gateway's round()
+
+
+_SOFT = replace(TABLE1, c_f_n_per_rad=0.8 * TABLE1.c_f_n_per_rad, c_r_n_per_rad=0.8 * TABLE1.c_r_n_per_rad)
+
+#: The fault set (issue 8).
+FAULTS: tuple[Fault, ...] = (
+    Fault("none", "none"),
+    Fault("steering_bias", "steering bias 0.02 rad from t = 0",
+          disturbance=Disturbance(steering_offset_rad=Constant(0.02))),
+    Fault("stiffness_0p8", "C_f, C_r x 0.8 in the plant", plant=PlantSpec(params=_SOFT)),
+    Fault("delay_alternating", "delay 0.08 <-> 0.12 s every 0.5 s", frame_delay=AlternatingDelay(0.08, 0.12, 0.5)),
+    Fault("delay_uniform", "uniform 0.05-0.15 s per frame", frame_delay=UniformDelay(0.05, 0.15, seed=0)),
+    Fault("delay_0p15", "true delay 0.15 s, 0.1 s configured", delay_s=0.15),
+    Fault("yaw_moment_step", "500 N m yaw-moment step at 12 s", disturbance=Disturbance(yaw_moment_n_m=Step(12.0, 500.0))),
+)
+
+#: (controller, estimate_delay) rows of the matrix.
+CONTROLLERS: tuple[tuple[str, bool], ...] = (
+    ("pid", False), ("cdob", False), ("cdob_pid", False), ("smith", False), ("smith", True),
+    ("fsp_pid", False), ("fsp_pid", True), ("rcdob_pid", False), ("rcdob_pid", True),
+)
+
+#: Goals of issue 8 for the best robust controller: max |e_y| and |e_y(end)| under every fault (m),
+#: and its no-fault max |e_y| no worse than the modified CDOB's (``reference``) -- to within
+#: ``equal_m``, since the robust CDOB equals the modified CDOB without a fault by construction
+#: and the two realizations differ by rounding (1e-9 m).
+GOALS = {"max_abs_ey_m": 0.20, "abs_e_y_end_m": 0.005, "reference": "cdob_pid", "equal_m": 1e-6}
+
+ROBUSTNESS_COLUMNS = ("controller", "estimate_delay", "fault", "max_abs_ey_m", "e_y_end_m", "rms_ey_m",
+                      "max_abs_steer_rad", "verdict")
+
+
+def row_label(controller: str, estimate_delay: bool) -> str:
+    """The display name of a matrix row (``fsp_pid + est.``)."""
+    return controller + (" + est." if estimate_delay else "")
+
+
+@dataclass
+class RobustnessMatrix:
+    """The runs of the matrix, their faults and results."""
+
+    cells: list[tuple[str, bool, Fault]]
+    result: SimResult
+
+    def rows(self) -> list[dict]:
+        out = []
+        for (ctrl, est, fault), m in zip(self.cells, self.result.metrics):
+            out.append({"controller": ctrl, "estimate_delay": est, "fault": fault.name, **m.as_dict()})
+        return out
+
+
+def run_robustness(
+    *,
+    controllers: Sequence[tuple[str, bool]] = CONTROLLERS,
+    faults: Sequence[Fault] = FAULTS,
+    config: ControllerConfig = ControllerConfig(),
+    progress: ProgressFn | None = None,
+) -> RobustnessMatrix:
+    """Simulate every controller under every fault in one batch."""
+    from hil.paths import get_path
+
+    path = get_path(PATH)
+    dt = config.dt_s
+    settle = RUN_S - path.length_m / SPEED_MPS
+    n = math.ceil(round(RUN_S / dt, 6))
+    cells, specs, frames = [], [], []
+    for ctrl, est in controllers:
+        for f in faults:
+            cells.append((ctrl, est, f))
+            specs.append(RunSpec(path=path, controller=ctrl, delay_fwd_s=f.delay_s, speed_mps=SPEED_MPS,
+                                 plant=f.plant, disturbance=f.disturbance, known_delay_s=CONFIGURED_DELAY_S,
+                                 estimate_delay=est))
+            frames.append(f.frame_steps(n, dt))
+    result = simulate(specs, config=config, settle_s=settle, delay_fwd=FrameDelay(np.stack(frames)),
+                      progress=progress)
+    return RobustnessMatrix(cells=cells, result=result)
+
+
+def write_robustness_csv(rows: list[dict], file: FsPath, columns: Sequence[str] = ROBUSTNESS_COLUMNS) -> None:
+    """``robustness.csv`` with :data:`ROBUSTNESS_COLUMNS`, one row per run."""
+    with open(file, "w", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def goal_report(rows: list[dict]) -> list[dict]:
+    """Per matrix row: worst max |e_y|, worst |e_y(end)|, no-fault max |e_y|, and whether it meets :data:`GOALS`."""
+    ref = next(r["max_abs_ey_m"] for r in rows if r["controller"] == GOALS["reference"] and r["fault"] == "none"
+               and not r["estimate_delay"])
+    out = []
+    for key in dict.fromkeys((r["controller"], r["estimate_delay"]) for r in rows):
+        mine = [r for r in rows if (r["controller"], r["estimate_delay"]) == key]
+        worst = max(mine, key=lambda r: r["max_abs_ey_m"])
+        worst_end = max(mine, key=lambda r: abs(r["e_y_end_m"]))
+        none = next(r["max_abs_ey_m"] for r in mine if r["fault"] == "none")
+        met = (worst["max_abs_ey_m"] <= GOALS["max_abs_ey_m"] and abs(worst_end["e_y_end_m"]) <= GOALS["abs_e_y_end_m"]
+               and none <= ref + GOALS["equal_m"] and all(r["verdict"] == "stable" for r in mine))
+        out.append({"row": row_label(*key), "worst_max_abs_ey_m": worst["max_abs_ey_m"], "worst_fault": worst["fault"],
+                    "worst_abs_e_y_end_m": abs(worst_end["e_y_end_m"]), "worst_end_fault": worst_end["fault"],
+                    "none_max_abs_ey_m": none, "meets_goals": met})
+    return out
+
+
+def table_text(rows: list[dict]) -> str:
+    """max |e_y| (m) / e_y end (mm) / verdict, controllers down, faults across, for the terminal."""
+    faults = list(dict.fromkeys(r["fault"] for r in rows))
+    keys = list(dict.fromkeys((r["controller"], r["estimate_delay"]) for r in rows))
+    cell = {(r["controller"], r["estimate_delay"], r["fault"]): r for r in rows}
+    head = f"{'controller':<18}" + "".join(f"{f[:17]:>19}" for f in faults)
+    lines = [head, "-" * len(head)]
+    mark = {"stable": "", "limit_cycle": " LC", "unstable": " U"}
+    for key in keys:
+        parts = []
+        for f in faults:
+            r = cell[key + (f,)]
+            parts.append(f"{r['max_abs_ey_m']:.3g}/{1e3 * r['e_y_end_m']:.3g}{mark[r['verdict']]}".rjust(19))
+        lines.append(f"{row_label(*key):<18}" + "".join(parts))
+    return "\n".join(lines) + "\n(max |e_y| m / e_y end mm; LC limit cycle, U unstable)"
+
+
+def run_estimator_study(*, config: ControllerConfig = ControllerConfig(), fault: str = "delay_0p15",
+                        progress: ProgressFn | None = None) -> list[dict]:
+    """What the online delay estimate buys under ``fault`` (true 0.15 s, 0.1 s configured).
+
+    Rows: the Smith predictor with and without the estimate; the filtered Smith
+    predictor designed for the configured delay's error (``kappa`` =
+    ``delay_uncertainty``, no estimate), designed for the jitter only
+    (``estimated_delay_uncertainty``) without and with the estimate.
+    """
+    f = next(x for x in FAULTS if x.name == fault)
+    narrow = replace(config, robust=replace(config.robust, delay_uncertainty=config.robust.estimated_delay_uncertainty))
+    cases = [(config, "smith", False, None), (config, "smith", True, None),
+             (config, "fsp_pid", False, config.robust.delay_uncertainty),
+             (narrow, "fsp_pid", False, config.robust.estimated_delay_uncertainty),
+             (config, "fsp_pid", True, config.robust.estimated_delay_uncertainty)]
+    out = []
+    for cfg, ctrl, est, kappa in cases:
+        m = run_robustness(controllers=[(ctrl, est)], faults=[f], config=cfg)
+        row = m.rows()[0]
+        out.append(row | {"delay_uncertainty": kappa if kappa is not None else ""})
+        if progress is not None:
+            progress(len(out) / len(cases))
+    return out
