@@ -25,22 +25,30 @@ constant of ``alpha = e^{-dt/T_f}`` comes from the small-gain rule (R5):
 robust stability for a delay error of ``+-kappa d``.
 
 Stable implementation. ``1 - F_r w^d = P(w) / D_f(w)`` and ``P = (1 - w)^2 P~``
-exactly, so with the de-integrated model ``n / a = (1 - w)^2 G_n`` (R1)
+exactly, so with the de-integrated model ``(1 - w)^2 G_n`` (R1)
 
-    S U = P~(w) [ n(w) / (a(w) D_f(w)) U ]                                          (F2)
+    S U = P~(w) [ (1 - w)^2 G_n(w) / D_f(w) U ]                                     (F2)
 
--- stable filters only (``a`` below the critical speed, ``D_f``), no copy of the
-plant's integrators, so the internal model cannot drift. Per step ``k``:
+-- stable filters only: the de-integrated model runs on the single-track states
+alone (:class:`~hil.control.robust_filter.DeintegratedModel`, stable below the
+critical speed), no copy of the plant's integrators, so the internal model
+cannot drift. ``1 / D_f`` runs as
+``H^m / (1 - alpha)^m`` with the unity-gain lags ``H`` of
+:class:`~hil.control.lti.NormalizedLag`, and ``F_r`` as
+``(T_0 + T_1 (1 - w) + T_2 (1 - w)^2) H^m`` (``T`` = :func:`~hil.control.robust_filter.lag_weights`):
+the direct forms would carry states of ``y / (1 - alpha)^m`` (~1e6 y) and lose
+six digits. Per step ``k``:
 
-1. ``s[k] = n(w) r`` over the history of ``r = U / a`` (up to ``r[k-1]``:
-   ``n_0 = 0``, the ZOH's one-step delay), ``t[k] = s[k] / D_f``;
-2. ``S U = P~ . [t[k], t[k-1], ...]`` and ``F_r Y = N . [q[k], q[k-1], q[k-2]]``
-   with ``q = Y / D_f``; ``Y_fb = F_r Y + S U``;
-3. ``u[k] = PID(Y_fb)``; push ``r[k] = u[k] / a``.
+1. ``s[k] = (1 - w)^2 G_n U`` from the de-integrated model (inputs up to
+   ``u[k-1]``, the ZOH's one-step delay), ``t[k] = H^m s[k]``;
+2. ``S U = p_bar . [t[k], t[k-1], ...]`` with ``p_bar = P~ / (1 - alpha)^m``;
+   ``(s_m, D1, D2) = NormalizedLag(Y)``, ``F_r Y = (T_0 s_m + T_1 D1) + T_2 D2``;
+   ``Y_fb = F_r Y + S U``;
+3. ``u[k] = PID(Y_fb)``, pushed into the de-integrated model.
 
-A new delay (:meth:`set_delay_steps`) changes only the numerators ``N`` and
-``P~``; the states depend on ``a`` and ``D_f`` alone, so the output is exactly
-that of the filter designed for the new delay had it run from the start.
+A new delay (:meth:`set_delay_steps`) changes only the weights ``T`` and the
+numerator ``p_bar``; the states depend on ``a`` and ``alpha`` alone, so the output
+is exactly that of the filter designed for the new delay had it run from the start.
 """
 
 from __future__ import annotations
@@ -48,11 +56,11 @@ from __future__ import annotations
 import numpy as np
 
 from hil.control.base import LateralController
-from hil.control.lti import AllPole, History
+from hil.control.lti import History, NormalizedLag
 from hil.control.pid import PidController
 from hil.control.robust_filter import (
+    DeintegratedModel,
     RobustFilterSpec,
-    deintegrated_model,
     predictor_polynomials,
     robust_time_constant_s,
     stacked_polynomials,
@@ -96,8 +104,7 @@ class FilteredSmithPredictor(LateralController):
         ref = int(np.max(d0, initial=0))
         self.time_constant_s = robust_time_constant_s(pid=feedback, model=model, delay_steps=ref, spec=spec)
         self.max_delay_steps = max(ref, int(max_delay_steps or 0))
-        self.num, self.den = deintegrated_model(model)
-        self._d_f = predictor_polynomials(ref, self.time_constant_s, spec.order, self.dt_s)[0]
+        self.alpha = predictor_polynomials(ref, self.time_constant_s, spec.order, self.dt_s).alpha
         self.set_delay_steps(d0)
         self.reset()
 
@@ -107,25 +114,24 @@ class FilteredSmithPredictor(LateralController):
         if np.any(d < 0) or np.any(d > self.max_delay_steps):
             raise ConfigError(f"predictor delay must lie in [0, {self.max_delay_steps}] steps, got {delay_steps!r}")
         self.delay_steps = d
-        self._n, self._p, _ = stacked_polynomials(d, self.time_constant_s, self.spec.order, self.dt_s)
+        weights, self._p, _ = stacked_polynomials(d, self.time_constant_s, self.spec.order, self.dt_s)
+        self._w0, self._w1, self._w2 = (np.array(weights[..., j]) for j in range(3))
 
     def reset(self) -> None:
         self.feedback.reset()
         shape = self.batch_shape
-        self._r = AllPole(self.den, shape)
-        self._r_hist = History(len(self.num) - 1, shape)
-        self._t = AllPole(self._d_f, shape)
-        self._t_hist = History(self.max_delay_steps + len(self._d_f), shape)
-        self._q = AllPole(self._d_f, shape)
-        self._q_hist = History(3, shape)
+        self._g = DeintegratedModel(self.model, shape)
+        self._t = NormalizedLag(self.alpha, self.spec.order, shape)
+        self._t_hist = History(self.max_delay_steps + self.spec.order + 1, shape)
+        self._y = NormalizedLag(self.alpha, self.spec.order, shape)
         self.y_feedback = np.zeros(shape)
         self._reset_delay_estimate()
 
     def update(self, e_y_m: np.ndarray | float, rho_ref_1pm: np.ndarray | float) -> np.ndarray:
-        t = self._t.update(self._r_hist.dot(self.num[1:]))
-        self._t_hist.push(t)
-        self._q_hist.push(self._q.update(e_y_m))
-        self.y_feedback = self._q_hist.dot(self._n) + self._t_hist.dot(self._p)
+        self._t_hist.push(self._t.update(self._g.output())[0])
+        s_m, d1, d2 = self._y.update(e_y_m)
+        f_y = self._w0 * s_m + self._w1 * d1 + self._w2 * d2
+        self.y_feedback = f_y + self._t_hist.dot(self._p)
         u = self.feedback.update(self.y_feedback)
-        self._r_hist.push(self._r.update(u))
+        self._g.push(u)
         return u

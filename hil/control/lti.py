@@ -119,3 +119,47 @@ class History:
             raise ValueError(f"numerator of {n} taps exceeds the history of {self.length}")
         window = self.window(n)
         return window @ b if b.ndim == 1 else np.einsum("...i,...i->...", window, b)
+
+
+class NormalizedLag:
+    """``H^m x`` with ``H = (1 - alpha) / (1 - alpha w)`` and its first two differences, well-conditioned.
+
+    ``m`` cascaded first-order lags of unity DC gain, each updated in increment form
+    ``s_j[k] = s_j[k-1] + (1 - alpha) (s_(j-1)[k] - s_j[k-1])`` (``s_0 = x``), so every
+    state has the magnitude of ``x``. The differences of the last one are formed
+    from the increments, never by subtracting nearly equal states:
+
+        D1[k] = (1 - w) s_m = (1 - alpha) (s_(m-1)[k] - s_m[k-1])
+        D2[k] = (1 - w)^2 s_m = (1 - alpha) (D1_(m-1)[k] - D1[k-1])
+
+    with ``D1_(m-1) = (1 - alpha) (s_(m-2)[k] - s_(m-1)[k-1])``. A weighted sum
+    ``T0 s_m + T1 D1 + T2 D2`` is then the filter ``(T0 + T1 (1 - w) + T2 (1 - w)^2) H^m``
+    with an error of a few ulps of ``x`` where the direct form ``N(w) / (1 - alpha w)^m``
+    would carry states of ``x / (1 - alpha)^m``.
+    """
+
+    def __init__(self, alpha: float, order: int, batch_shape: tuple[int, ...] = ()) -> None:
+        if not 0 <= alpha < 1 or order < 2:
+            raise ValueError(f"normalized lag needs 0 <= alpha < 1 and order >= 2, got {alpha!r}, {order!r}")
+        self.alpha, self.order = float(alpha), int(order)
+        self.gain = 1.0 - self.alpha
+        self.batch_shape = tuple(batch_shape)
+        self.reset()
+
+    def reset(self) -> None:
+        self._s = [np.zeros(self.batch_shape) for _ in range(self.order)]  # s_1 .. s_m at k-1
+        self._d1 = np.zeros(self.batch_shape)  # D1[k-1]
+
+    def update(self, x: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(s_m, D1, D2)`` at this step."""
+        g, s = self.gain, self._s
+        prev = np.asarray(x, dtype=float)
+        inc = None
+        for j in range(self.order):
+            inc_prev = inc
+            inc = g * (prev - s[j])
+            s[j] = s[j] + inc
+            prev = s[j]
+        d2 = g * (inc_prev - self._d1)
+        self._d1 = inc
+        return prev, inc, d2

@@ -41,20 +41,32 @@ error in (C2). Nothing is tuned.
 The curvature term ``G_rho (Q - F_c z^-b)`` keeps one integrator: its
 ``R = N_q D_f - w^b N_c`` has only the single zero ``R(1) = 0``, because the
 curvature reaches the measurement after ``b``, not ``d``, steps. It acts on the
-*known* curvature alone, so no feedback signal can make it drift; it is
-implemented as a running sum of ``rho`` (the path's heading change, bounded)
-through stable filters. This term is what keeps the modified CDOB's behaviour
-in (C1) -- including its limitation: on a path with a net heading change
-under input delay it leaves the modified CDOB's offset, since there ``E = 0``.
+*known* curvature alone, so no feedback signal can make it drift, and it is
+run as four copies of the nominal model driven by curvature-only inputs (they
+carry the path's own lateral response, as the modified CDOB's model does).
+This term is what keeps the modified CDOB's behaviour in (C1) -- including
+its limitation: after a path with a net heading change under input delay it
+leaves the modified CDOB's offset, since there ``E = 0``.
 
-Implementation of (C2), all filters stable (``a``: the de-integrated model's
-denominator, Eq. R1; ``D = D_f D_q``; ``n_u``, ``n_rho``: de-integrated numerators):
+Implementation of (C2) (``G_de = (1 - w)^2 G_n`` the de-integrated model of
+:class:`~hil.control.robust_filter.DeintegratedModel`, Eq. R1; ``1 / D_f`` as the unity-gain lags ``H^m / (1 - alpha)^m``
+of :class:`~hil.control.lti.NormalizedLag`, as in :mod:`hil.control.fsp`;
+``L(x) = (s_m, D1, D2)`` its outputs and ``T`` the weights of ``N_c / (1 - alpha)^m``
+in powers of ``(1 - w)``, so ``F_c x = T . L(x / D_q)``):
 
-    Y_fb = Y - Q Y + N_c [Y / D] + P~_c [n_u / (a D) U] + R~ [n_rho / (a D) sum(rho)]
+    Y_fb = Y - Q Y + T . L(Y / D_q) + p_bar . [H^m G_de U / D_q]
+           + G_rho Q rho - T . G_rho z^-b L(rho / D_q)
 
-with ``P_c = (1 - w)^2 P~_c``, ``R = (1 - w) R~``; ``Q Y`` by the paper's ZOH Q
-filter (:class:`~hil.control.q_filter.QFilter`). The FIR numerators come last,
-so a new delay (:meth:`set_delay_steps`) is seamless as in :mod:`hil.control.fsp`.
+with ``p_bar = P~_c / (1 - alpha)^m`` (``P_c = (1 - w)^2 P~_c``) an FIR numerator
+over a history, ``Q Y`` and ``Q rho`` by the paper's ZOH Q filter
+(:class:`~hil.control.q_filter.QFilter`), and ``G_rho`` the nominal model's
+curvature response, one model per input (``Q rho`` and the three components of
+``z^-b L``), weighted by ``T`` only at the output. Everything that depends on
+the delay (``T``, ``p_bar``) is applied last, so a new delay
+(:meth:`set_delay_steps`) is seamless as in :mod:`hil.control.fsp`. (An FIR
+form of the curvature term, ``R~ / (1 - alpha)^m`` over a running sum of
+``rho``, needs coefficients of ~1e6 and loses five digits: 2e-11 m against the
+modified CDOB where this form agrees to 5e-14 m.)
 """
 
 from __future__ import annotations
@@ -63,12 +75,12 @@ import numpy as np
 from numpy.polynomial import polynomial as npoly
 
 from hil.control.base import LateralController
-from hil.control.lti import AllPole, History
+from hil.control.lti import AllPole, History, NormalizedLag
 from hil.control.pid import PidController
 from hil.control.q_filter import QFilter
 from hil.control.robust_filter import (
+    DeintegratedModel,
     RobustFilterSpec,
-    deintegrated_model,
     predictor_polynomials,
     robust_time_constant_s,
     stacked_polynomials,
@@ -120,10 +132,7 @@ class RobustModifiedCdob(LateralController):
         self.time_constant_s = robust_time_constant_s(pid=feedback, model=model, delay_steps=ref, spec=spec,
                                                       target=self.target, extra=one_minus_q)
         self.max_delay_steps = max(ref, int(max_delay_steps or 0))
-        self.num_u, self.den = deintegrated_model(model, "u")
-        self.num_rho, _ = deintegrated_model(model, "rho")
-        d_f = predictor_polynomials(ref, self.time_constant_s, spec.order, self.dt_s, self.target)[0]
-        self._den_c = npoly.polymul(d_f, self.target[1])
+        self.alpha = predictor_polynomials(ref, self.time_constant_s, spec.order, self.dt_s, self.target).alpha
         self.set_delay_steps(d0)
         self.reset()
 
@@ -134,33 +143,38 @@ class RobustModifiedCdob(LateralController):
             raise ConfigError(f"robust CDOB delay must lie in [{self.curvature_delay_steps}, "
                               f"{self.max_delay_steps}] steps, got {delay_steps!r}")
         self.delay_steps = d
-        self._n, self._p, self._r = stacked_polynomials(d, self.time_constant_s, self.spec.order, self.dt_s,
-                                                         self.target, self.curvature_delay_steps)
+        weights, self._p, _ = stacked_polynomials(d, self.time_constant_s, self.spec.order, self.dt_s, self.target)
+        self._w0, self._w1, self._w2 = (np.array(weights[..., j]) for j in range(3))
 
     def reset(self) -> None:
         self.feedback.reset()
-        shape, den_c = self.batch_shape, self._den_c
-        self._qy = QFilter(self.dt_s, self.q_spec, batch_shape=shape)
-        self._y = AllPole(den_c, shape)
-        self._y_hist = History(3, shape)
-        self._u_a, self._rho_a = AllPole(self.den, shape), AllPole(self.den, shape)
-        self._u_a_hist, self._rho_a_hist = History(4, shape), History(4, shape)
-        self._u_d, self._rho_d = AllPole(den_c, shape), AllPole(den_c, shape)
-        self._u_d_hist = History(self.max_delay_steps + len(den_c), shape)
-        self._rho_d_hist = History(self._r.shape[-1], shape)
-        self._rho_sum = np.zeros(shape)
+        shape, d_q, m = self.batch_shape, self.target[1], self.spec.order
+        self._q_y, self._q_rho = (QFilter(self.dt_s, self.q_spec, batch_shape=shape) for _ in range(2))
+        self._y_q, self._y_lag = AllPole(d_q, shape), NormalizedLag(self.alpha, m, shape)
+        self._u_g = DeintegratedModel(self.model, shape)
+        self._u_q, self._u_lag = AllPole(d_q, shape), NormalizedLag(self.alpha, m, shape)
+        self._u_hist = History(self.max_delay_steps + len(d_q) + m, shape)
+        self._rho_q, self._rho_lag = AllPole(d_q, shape), NormalizedLag(self.alpha, m, shape)
+        self._rho_hist = History(self.curvature_delay_steps + 1, shape + (3,))
+        self._x_rho = np.zeros(shape + (4, 4))  # G_rho models driven by Q rho, z^-b (s_m, D1, D2)
         self.y_feedback = np.zeros(shape)
         self._reset_delay_estimate()
 
     def update(self, e_y_m: np.ndarray | float, rho_ref_1pm: np.ndarray | float) -> np.ndarray:
         y = np.asarray(e_y_m, dtype=float)
-        self._y_hist.push(self._y.update(y))
-        self._u_d_hist.push(self._u_d.update(self._u_a_hist.dot(self.num_u[1:])))
-        self._rho_d_hist.push(self._rho_d.update(self._rho_a_hist.dot(self.num_rho[1:])))
-        correction = self._y_hist.dot(self._n) + self._u_d_hist.dot(self._p) + self._rho_d_hist.dot(self._r)
-        self.y_feedback = y - self._qy.update(y) + correction
+        w0, w1, w2 = self._w0, self._w1, self._w2
+        s_m, d1, d2 = self._y_lag.update(self._y_q.update(y))
+        f_y = w0 * s_m + w1 * d1 + w2 * d2
+        self._u_hist.push(self._u_lag.update(self._u_q.update(self._u_g.output()))[0])
+        g = self._x_rho[..., 3]  # e_y of each curvature model (ZOH: inputs up to k-1)
+        b_rho = g[..., 0] - (w0 * g[..., 1] + w1 * g[..., 2] + w2 * g[..., 3])
+        self.y_feedback = y - self._q_y.update(y) + (f_y + self._u_hist.dot(self._p) + b_rho)
         u = self.feedback.update(self.y_feedback)
-        self._u_a_hist.push(self._u_a.update(u))
-        self._rho_sum = self._rho_sum + np.asarray(rho_ref_1pm, dtype=float)
-        self._rho_a_hist.push(self._rho_a.update(self._rho_sum))
+        self._u_g.push(u)
+        rho = np.asarray(rho_ref_1pm, dtype=float)
+        self._rho_hist.push(np.stack(self._rho_lag.update(self._rho_q.update(rho)), axis=-1))
+        inputs = np.empty(self.batch_shape + (4,))
+        inputs[..., 0] = self._q_rho.update(rho)
+        inputs[..., 1:] = self._rho_hist.window(self.curvature_delay_steps + 1)[..., -1]
+        self._x_rho = self.model.step(self._x_rho, 0.0, inputs)
         return u

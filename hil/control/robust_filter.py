@@ -61,6 +61,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 from numpy.polynomial import polynomial as npoly
@@ -73,8 +74,11 @@ from hil.model import DiscreteModel
 __all__ = [
     "RobustFilterSpec",
     "deintegrated_model",
+    "DeintegratedModel",
     "matching_numerator",
     "predictor_polynomials",
+    "PredictorDesign",
+    "lag_weights",
     "stacked_polynomials",
     "robust_time_constant_s",
     "MATCH_ORDER",
@@ -159,6 +163,50 @@ def deintegrated_model(model: DiscreteModel, column: str = "u") -> tuple[np.ndar
     return num, den
 
 
+class DeintegratedModel:
+    """``g = (1 - w)^2 G_n(w) u``: the second difference of the nominal ``e_y``, from stable states only.
+
+    With ``z = [beta, r]`` and ``p = [dpsi_p, e_y]`` the ZOH model is
+    ``z' = A2d z + b_z u``, ``p' = C z + J p + b_p u`` with ``J = [[1, 0], [V dt, 1]]``
+    (the exact exponential of the kinematics). Differencing the ``e_y`` row twice
+    removes ``p`` (``(J - I) p = [0, V dt dpsi_p]`` and ``dpsi_p`` differences to
+    ``C_0 z + b_p0 u``):
+
+        g[k] = c_g . z[k-2] + e_1 u[k-2] + e_0 u[k-1],
+        c_g = C_1 (A2d - I) + V dt C_0,  e_1 = C_1 b_z + V dt b_p0 - b_p1,  e_0 = b_p1
+
+    (``C_0``, ``C_1`` the ``dpsi_p`` and ``e_y`` rows of ``C``). The states are the
+    single-track ones, stable below the critical speed and of the size of ``u``: the
+    transfer-function form ``n(w) / a(w)`` would cancel 1 part in 6e4 at 10 m/s.
+    Batch-aware; at step ``k`` :meth:`output` is ``g[k]`` (inputs up to ``k - 1``),
+    then :meth:`push` takes ``u[k]``.
+    """
+
+    def __init__(self, model: DiscreteModel, batch_shape: tuple[int, ...] = ()) -> None:
+        a_d, b = model.a_d, model.b_u_d
+        self._a2 = np.ascontiguousarray(a_d[:2, :2].T)  # z @ A2d^T
+        self._bz = np.array(b[:2])
+        c0, c1 = a_d[2, :2], a_d[3, :2]
+        vdt = a_d[3, 2]
+        self._cg = c1 @ (a_d[:2, :2] - np.eye(2)) + vdt * c0
+        self._e1 = float(c1 @ b[:2] + vdt * b[2] - b[3])
+        self._e0 = float(b[3])
+        self.batch_shape = tuple(batch_shape)
+        self.reset()
+
+    def reset(self) -> None:
+        self._z = np.zeros(self.batch_shape + (2,))  # z[k-2]
+        self._u2 = np.zeros(self.batch_shape)  # u[k-2]
+        self._u1 = np.zeros(self.batch_shape)  # u[k-1]
+
+    def output(self) -> np.ndarray:
+        return self._z @ self._cg + self._e1 * self._u2 + self._e0 * self._u1
+
+    def push(self, u: np.ndarray | float) -> None:
+        self._z = self._z @ self._a2 + self._u2[..., None] * self._bz
+        self._u2, self._u1 = self._u1, np.asarray(u, dtype=float)
+
+
 def matching_numerator(base: np.ndarray, delay_steps: int, n_match: int = MATCH_ORDER) -> np.ndarray:
     """``N(w) = base(w) w^-d mod (w - 1)^n_match`` (Eq. R3), ascending in ``w``, degree ``n_match - 1``."""
     base = np.asarray(base, dtype=float)
@@ -182,16 +230,53 @@ def _filter_numerator(delay_steps: int, alpha: float, order: int, n_t: np.ndarra
     return d_f, base, matching_numerator(base, delay_steps)
 
 
+def lag_weights(n_t: np.ndarray, alpha: float, order: int, delay_steps: int, n_match: int = MATCH_ORDER) -> np.ndarray:
+    """``T`` with ``N / (1 - alpha)^m = sum_j T_j (1 - w)^j`` (Eq. R3), for :class:`~hil.control.lti.NormalizedLag`.
+
+    In ``v = 1 - w``: ``D_f / (1 - alpha)^m = (1 + beta v)^m`` with ``beta = alpha / (1 - alpha)``,
+    ``w^-d = (1 - v)^-d = sum_j C(d + j - 1, j) v^j`` and ``N_T(1 - v)``; ``T`` is their product
+    truncated after ``v^(n_match - 1)`` -- sums of products of exact binomials, no cancellation.
+    """
+    beta = alpha / (1.0 - alpha)
+    lag = np.array([math.comb(order, j) * beta**j for j in range(n_match)])
+    delay = np.array([float(math.comb(delay_steps + j - 1, j)) if delay_steps else float(j == 0)
+                      for j in range(n_match)])
+    target = np.zeros(n_match)
+    for i, c in enumerate(np.ravel(n_t)):
+        for j in range(min(i, n_match - 1) + 1):
+            target[j] += c * math.comb(i, j) * (-1) ** j
+    return np.convolve(np.convolve(lag, delay)[:n_match], target)[:n_match]
+
+
+class PredictorDesign(NamedTuple):
+    """One delay's robust filter (Eqs. R2-R3).
+
+    ``d_f`` and ``n`` are ``F``'s direct-form denominator and numerator; the
+    controllers run the well-conditioned form ``F = (sum_j weights_j (1 - w)^j) H^m / D_T``,
+    ``H = (1 - alpha) / (1 - alpha w)``, and the FIR numerators ``p_bar = P~ / (1 - alpha)^m``
+    (and ``r_bar = R~ / (1 - alpha)^m``) on ``H^m``-filtered histories.
+    """
+
+    alpha: float
+    d_f: np.ndarray
+    n: np.ndarray
+    weights: np.ndarray
+    p_bar: np.ndarray
+    r_bar: np.ndarray | None
+
+
 @lru_cache(maxsize=256)
-def _polynomials(delay_steps: int, alpha: float, order: int, n_t: tuple, lag_steps: int | None):
+def _design(delay_steps: int, alpha: float, order: int, n_t: tuple, lag_steps: int | None) -> PredictorDesign:
     d_f, base, n = _filter_numerator(delay_steps, alpha, order, np.asarray(n_t))
+    scale = (1.0 - alpha) ** order
     p = npoly.polysub(base, np.concatenate([np.zeros(delay_steps), n]))
     p_tilde = poly_divide_exact(p, [1.0, -2.0, 1.0], what="robust filter P / (1 - w)^2")
-    r_tilde = None
+    r_bar = None
     if lag_steps is not None:  # a second delay through the same filter: only a single zero at w = 1
         r = npoly.polysub(base, np.concatenate([np.zeros(lag_steps), n]))
-        r_tilde = poly_divide_exact(r, [1.0, -1.0], what="robust filter R / (1 - w)")
-    return d_f, n, p_tilde, r_tilde
+        r_bar = poly_divide_exact(r, [1.0, -1.0], what="robust filter R / (1 - w)") / scale
+    weights = lag_weights(np.asarray(n_t), alpha, order, delay_steps)
+    return PredictorDesign(alpha, d_f, n, weights, p_tilde / scale, r_bar)
 
 
 def predictor_polynomials(
@@ -201,16 +286,16 @@ def predictor_polynomials(
     dt_s: float,
     target: tuple[np.ndarray, np.ndarray] = (np.ones(1), np.ones(1)),
     lag_steps: int | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-    """``(D_f, N, P~, R~)`` of Eqs. (R2)-(R3) for one delay (cached).
+) -> PredictorDesign:
+    """The :class:`PredictorDesign` of Eqs. (R2)-(R3) for one delay (cached).
 
     ``P~ = P / (1 - w)^2``. With ``lag_steps = b``, also ``R~ = R / (1 - w)`` for
     ``R = N_T D_f - w^b N`` (the robust CDOB's curvature path, which has only the
-    single zero ``R(1) = 0``); otherwise ``None``.
+    single zero ``R(1) = 0``).
     """
     alpha = math.exp(-dt_s / time_constant_s)
     n_t = tuple(float(v) for v in np.ravel(target[0]))
-    return _polynomials(int(delay_steps), alpha, int(order), n_t, None if lag_steps is None else int(lag_steps))
+    return _design(int(delay_steps), alpha, int(order), n_t, None if lag_steps is None else int(lag_steps))
 
 
 def stacked_polynomials(
@@ -221,24 +306,21 @@ def stacked_polynomials(
     target: tuple[np.ndarray, np.ndarray] = (np.ones(1), np.ones(1)),
     lag_steps: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """``N``, ``P~`` (and ``R~``) of every run's delay, stacked along the last axis and zero-padded.
-
-    Shapes ``batch_shape + (3,)``, ``batch_shape + (max len,)``.
-    """
+    """``weights``, ``p_bar`` (and ``r_bar``) of every run's delay, stacked on the last axis, zero-padded."""
     d = np.asarray(delay_steps, dtype=np.int64)
     designs = {int(v): predictor_polynomials(int(v), time_constant_s, order, dt_s, target, lag_steps)
                for v in np.unique(d)}
-    width = max(len(p[2]) for p in designs.values())
-    n_out = np.zeros(d.shape + (MATCH_ORDER,))
+    width = max(len(p.p_bar) for p in designs.values())
+    w_out = np.zeros(d.shape + (MATCH_ORDER,))
     p_out = np.zeros(d.shape + (width,))
-    r_out = None if lag_steps is None else np.zeros(d.shape + (max(len(p[3]) for p in designs.values()),))
-    for v, (_, n, p_tilde, r_tilde) in designs.items():
+    r_out = None if lag_steps is None else np.zeros(d.shape + (max(len(p.r_bar) for p in designs.values()),))
+    for v, des in designs.items():
         rows = d == v
-        n_out[rows] = n
-        p_out[rows, : len(p_tilde)] = p_tilde
+        w_out[rows] = des.weights
+        p_out[rows, : len(des.p_bar)] = des.p_bar
         if r_out is not None:
-            r_out[rows, : len(r_tilde)] = r_tilde
-    return n_out, p_out, r_out
+            r_out[rows, : len(des.r_bar)] = des.r_bar
+    return w_out, p_out, r_out
 
 
 def robust_time_constant_s(
