@@ -114,7 +114,7 @@ class FilteredSmithPredictor(LateralController):
         if np.any(d < 0) or np.any(d > self.max_delay_steps):
             raise ConfigError(f"predictor delay must lie in [0, {self.max_delay_steps}] steps, got {delay_steps!r}")
         self.delay_steps = d
-        weights, self._p, _ = stacked_polynomials(d, self.time_constant_s, self.spec.order, self.dt_s)
+        weights, self._p = stacked_polynomials(d, self.time_constant_s, self.spec.order, self.dt_s)
         self._w0, self._w1, self._w2 = (np.array(weights[..., j]) for j in range(3))
 
     def reset(self) -> None:

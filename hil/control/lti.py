@@ -28,23 +28,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from numpy.polynomial import polynomial as npoly
 
-__all__ = ["AllPole", "History", "poly_divide_exact"]
-
-
-def poly_divide_exact(num: Sequence[float], den: Sequence[float], *, what: str) -> np.ndarray:
-    """``num / den`` for polynomials (ascending) known to divide exactly; returns the quotient.
-
-    The remainder, which is rounding only when ``den`` divides ``num``, is dropped; a
-    remainder larger than ``1e-9`` of ``num``'s largest coefficient means the
-    division was not exact and raises ``ValueError`` naming ``what``.
-    """
-    quot, rem = npoly.polydiv(np.asarray(num, dtype=float), np.asarray(den, dtype=float))
-    scale = float(np.max(np.abs(num))) or 1.0
-    if np.max(np.abs(rem)) > 1e-9 * scale:
-        raise ValueError(f"{what}: division is not exact (remainder {np.max(np.abs(rem)):.3g})")
-    return quot
+__all__ = ["AllPole", "History", "NormalizedLag"]
 
 
 class AllPole:

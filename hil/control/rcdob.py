@@ -143,7 +143,7 @@ class RobustModifiedCdob(LateralController):
             raise ConfigError(f"robust CDOB delay must lie in [{self.curvature_delay_steps}, "
                               f"{self.max_delay_steps}] steps, got {delay_steps!r}")
         self.delay_steps = d
-        weights, self._p, _ = stacked_polynomials(d, self.time_constant_s, self.spec.order, self.dt_s, self.target)
+        weights, self._p = stacked_polynomials(d, self.time_constant_s, self.spec.order, self.dt_s, self.target)
         self._w0, self._w1, self._w2 = (np.array(weights[..., j]) for j in range(3))
 
     def reset(self) -> None:

@@ -34,8 +34,19 @@ a quadratic ``N``: ``P`` has a triple zero at 1 iff
 i.e. ``N`` is the second-order Taylor polynomial of ``N_T D_f w^-d`` about
 ``w = 1`` (:func:`matching_numerator`). For ``T = 1`` this is ``F(1) = 1``,
 ``F'(1) = d`` and the second-derivative condition, in the variable ``z``.
-``P`` then divides by ``(1 - w)^2`` exactly (:func:`hil.control.lti.poly_divide_exact`)
-and the predictor is implemented with the quotient: no integrator inside.
+``P`` then divides by ``(1 - w)^2`` exactly -- the design runs in exact rational
+arithmetic (``alpha`` and ``N_T`` are binary floats, hence rationals), so the
+zero is exactly triple before the coefficients are rounded once -- and the
+predictor is implemented with the quotient: no integrator inside.
+
+Realization. The direct forms of these filters are ill-conditioned:
+``D_f(1) = (1 - alpha)^m`` is ~1e-7, so ``y / D_f`` carries states of 1e6 y, and
+``n / a`` cancels 1 part in 6e4. The controllers run instead the de-integrated
+model on the stable single-track states (:class:`DeintegratedModel`), ``1 / D_f``
+as unity-gain lags (:class:`~hil.control.lti.NormalizedLag`) and ``N / D_f`` as
+weights of ``(1 - w)^j`` on those (:func:`lag_weights`), all exact for the same
+transfer functions. (Designed in floating point, ``P~`` and the weights disagree
+by 1e-12 relative and the nominal cancellation in ``S`` by 7e-13 m; exact: 3e-14 m.)
 
 The time constant ``T_f`` (:func:`robust_time_constant_s`). With the real plant
 ``G w^{d'} = G_n w^d (1 + Delta)`` the characteristic equation of the loop is
@@ -60,13 +71,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from fractions import Fraction
 from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
 from numpy.polynomial import polynomial as npoly
 
-from hil.control.lti import poly_divide_exact
 from hil.control.pid import PidController
 from hil.errors import ConfigError
 from hil.model import DiscreteModel
@@ -207,54 +218,72 @@ class DeintegratedModel:
         self._u2, self._u1 = self._u1, np.asarray(u, dtype=float)
 
 
-def matching_numerator(base: np.ndarray, delay_steps: int, n_match: int = MATCH_ORDER) -> np.ndarray:
-    """``N(w) = base(w) w^-d mod (w - 1)^n_match`` (Eq. R3), ascending in ``w``, degree ``n_match - 1``."""
-    base = np.asarray(base, dtype=float)
-    # Taylor coefficients about w = 1: base(1 + v) = sum_j t_j v^j, w^-d = sum_j binom(-d, j) v^j.
-    t = np.zeros(n_match)
-    for i, c in enumerate(base):
-        for j in range(min(i, n_match - 1) + 1):
-            t[j] += c * math.comb(i, j)
-    s = np.array([(-1) ** j * math.comb(delay_steps + j - 1, j) if delay_steps else float(j == 0)
-                  for j in range(n_match)], dtype=float)
-    taylor = np.convolve(t, s)[:n_match]
-    out = np.zeros(n_match)
-    for j, c in enumerate(taylor):
-        out[: j + 1] += c * npoly.polypow([-1.0, 1.0], j)
+def _fractions(coeffs) -> list[Fraction]:
+    return [Fraction(float(c)) for c in np.ravel(coeffs)]
+
+
+def _taylor_at_1(base: list[Fraction], delay_steps: int, n_match: int) -> list[Fraction]:
+    """``t_j`` with ``base(w) w^-d = sum_j t_j (w - 1)^j + O((w - 1)^n_match)``, exactly."""
+    t = [sum(c * math.comb(i, j) for i, c in enumerate(base) if i >= j) for j in range(n_match)]
+    s = [Fraction((-1) ** j * math.comb(delay_steps + j - 1, j)) if delay_steps else Fraction(int(j == 0))
+         for j in range(n_match)]
+    return [sum(t[i] * s[j - i] for i in range(j + 1)) for j in range(n_match)]
+
+
+def _in_w(taylor: list[Fraction]) -> list[Fraction]:
+    """``sum_j t_j (w - 1)^j`` as coefficients ascending in ``w``."""
+    out = [Fraction(0)] * len(taylor)
+    for j, t in enumerate(taylor):
+        for i in range(j + 1):
+            out[i] += t * math.comb(j, i) * (-1) ** (j - i)
     return out
 
 
+def _exact_filter(delay_steps: int, alpha: float, order: int, n_t) -> tuple[list[Fraction], ...]:
+    """``D_f``, ``base = N_T D_f`` and the Taylor coefficients of Eq. (R3), in exact rational arithmetic.
+
+    ``alpha`` and ``N_T`` are binary floats, hence exact rationals: the design has no rounding
+    until its coefficients are returned as floats (the direct forms are ill-conditioned:
+    ``D_f(1) = (1 - alpha)^m`` ~ 1e-7 is the difference of coefficients ~1).
+    """
+    a = Fraction(alpha)
+    d_f = [math.comb(order, j) * (-a) ** j for j in range(order + 1)]
+    n_t = _fractions(n_t)
+    base = [Fraction(0)] * (len(n_t) + order)
+    for i, x in enumerate(n_t):
+        for j, y in enumerate(d_f):
+            base[i + j] += x * y
+    return d_f, base, _taylor_at_1(base, delay_steps, MATCH_ORDER)
+
+
+def matching_numerator(base: np.ndarray, delay_steps: int, n_match: int = MATCH_ORDER) -> np.ndarray:
+    """``N(w) = base(w) w^-d mod (w - 1)^n_match`` (Eq. R3), ascending in ``w``, degree ``n_match - 1``."""
+    return np.array([float(c) for c in _in_w(_taylor_at_1(_fractions(base), delay_steps, n_match))])
+
+
 def _filter_numerator(delay_steps: int, alpha: float, order: int, n_t: np.ndarray) -> tuple[np.ndarray, ...]:
-    d_f = npoly.polypow([1.0, -alpha], order)
-    base = npoly.polymul(n_t, d_f)
-    return d_f, base, matching_numerator(base, delay_steps)
+    d_f, base, taylor = _exact_filter(delay_steps, alpha, order, n_t)
+    return tuple(np.array([float(c) for c in x]) for x in (d_f, base, _in_w(taylor)))
 
 
-def lag_weights(n_t: np.ndarray, alpha: float, order: int, delay_steps: int, n_match: int = MATCH_ORDER) -> np.ndarray:
+def lag_weights(n_t: np.ndarray, alpha: float, order: int, delay_steps: int) -> np.ndarray:
     """``T`` with ``N / (1 - alpha)^m = sum_j T_j (1 - w)^j`` (Eq. R3), for :class:`~hil.control.lti.NormalizedLag`.
 
-    In ``v = 1 - w``: ``D_f / (1 - alpha)^m = (1 + beta v)^m`` with ``beta = alpha / (1 - alpha)``,
-    ``w^-d = (1 - v)^-d = sum_j C(d + j - 1, j) v^j`` and ``N_T(1 - v)``; ``T`` is their product
-    truncated after ``v^(n_match - 1)`` -- sums of products of exact binomials, no cancellation.
+    ``T_j = (-1)^j t_j / (1 - alpha)^m`` from the exact Taylor coefficients ``t_j``.
     """
-    beta = alpha / (1.0 - alpha)
-    lag = np.array([math.comb(order, j) * beta**j for j in range(n_match)])
-    delay = np.array([float(math.comb(delay_steps + j - 1, j)) if delay_steps else float(j == 0)
-                      for j in range(n_match)])
-    target = np.zeros(n_match)
-    for i, c in enumerate(np.ravel(n_t)):
-        for j in range(min(i, n_match - 1) + 1):
-            target[j] += c * math.comb(i, j) * (-1) ** j
-    return np.convolve(np.convolve(lag, delay)[:n_match], target)[:n_match]
+    _, _, taylor = _exact_filter(delay_steps, alpha, order, n_t)
+    scale = (1 - Fraction(alpha)) ** order
+    return np.array([float((-1) ** j * t / scale) for j, t in enumerate(taylor)])
 
 
 class PredictorDesign(NamedTuple):
     """One delay's robust filter (Eqs. R2-R3).
 
-    ``d_f`` and ``n`` are ``F``'s direct-form denominator and numerator; the
-    controllers run the well-conditioned form ``F = (sum_j weights_j (1 - w)^j) H^m / D_T``,
-    ``H = (1 - alpha) / (1 - alpha w)``, and the FIR numerators ``p_bar = P~ / (1 - alpha)^m``
-    (and ``r_bar = R~ / (1 - alpha)^m``) on ``H^m``-filtered histories.
+    ``d_f`` and ``n`` are ``F``'s direct-form denominator and numerator (for the
+    frequency-domain rule: evaluated near ``w = 1`` they lose digits, ``D_f(1) =
+    (1 - alpha)^m`` ~ 1e-7); the controllers run the well-conditioned form
+    ``F = (sum_j weights_j (1 - w)^j) H^m / D_T``, ``H = (1 - alpha) / (1 - alpha w)``,
+    and the FIR numerator ``p_bar = P~ / (1 - alpha)^m`` on an ``H^m``-filtered history.
     """
 
     alpha: float
@@ -262,21 +291,27 @@ class PredictorDesign(NamedTuple):
     n: np.ndarray
     weights: np.ndarray
     p_bar: np.ndarray
-    r_bar: np.ndarray | None
 
 
 @lru_cache(maxsize=256)
-def _design(delay_steps: int, alpha: float, order: int, n_t: tuple, lag_steps: int | None) -> PredictorDesign:
-    d_f, base, n = _filter_numerator(delay_steps, alpha, order, np.asarray(n_t))
-    scale = (1.0 - alpha) ** order
-    p = npoly.polysub(base, np.concatenate([np.zeros(delay_steps), n]))
-    p_tilde = poly_divide_exact(p, [1.0, -2.0, 1.0], what="robust filter P / (1 - w)^2")
-    r_bar = None
-    if lag_steps is not None:  # a second delay through the same filter: only a single zero at w = 1
-        r = npoly.polysub(base, np.concatenate([np.zeros(lag_steps), n]))
-        r_bar = poly_divide_exact(r, [1.0, -1.0], what="robust filter R / (1 - w)") / scale
-    weights = lag_weights(np.asarray(n_t), alpha, order, delay_steps)
-    return PredictorDesign(alpha, d_f, n, weights, p_tilde / scale, r_bar)
+def _design(delay_steps: int, alpha: float, order: int, n_t: tuple) -> PredictorDesign:
+    d_f, base, taylor = _exact_filter(delay_steps, alpha, order, n_t)
+    n = _in_w(taylor)
+    p = base + [Fraction(0)] * max(0, delay_steps + len(n) - len(base))
+    for i, c in enumerate(n):
+        p[delay_steps + i] -= c
+    for _ in range(2):  # P / (1 - w), twice: running sums; the triple zero leaves no remainder
+        acc, q = Fraction(0), []
+        for c in p[:-1]:
+            acc += c
+            q.append(acc)
+        if acc + p[-1] != 0:
+            raise ArithmeticError("robust filter: P has no double zero at w = 1")
+        p = q
+    scale = (1 - Fraction(alpha)) ** order
+    weights = np.array([float((-1) ** j * t / scale) for j, t in enumerate(taylor)])
+    return PredictorDesign(alpha, np.array([float(c) for c in d_f]), np.array([float(c) for c in n]), weights,
+                           np.array([float(c / scale) for c in p]))
 
 
 def predictor_polynomials(
@@ -285,17 +320,11 @@ def predictor_polynomials(
     order: int,
     dt_s: float,
     target: tuple[np.ndarray, np.ndarray] = (np.ones(1), np.ones(1)),
-    lag_steps: int | None = None,
 ) -> PredictorDesign:
-    """The :class:`PredictorDesign` of Eqs. (R2)-(R3) for one delay (cached).
-
-    ``P~ = P / (1 - w)^2``. With ``lag_steps = b``, also ``R~ = R / (1 - w)`` for
-    ``R = N_T D_f - w^b N`` (the robust CDOB's curvature path, which has only the
-    single zero ``R(1) = 0``).
-    """
+    """The :class:`PredictorDesign` of Eqs. (R2)-(R3) for one delay (cached); ``P~ = P / (1 - w)^2``."""
     alpha = math.exp(-dt_s / time_constant_s)
     n_t = tuple(float(v) for v in np.ravel(target[0]))
-    return _design(int(delay_steps), alpha, int(order), n_t, None if lag_steps is None else int(lag_steps))
+    return _design(int(delay_steps), alpha, int(order), n_t)
 
 
 def stacked_polynomials(
@@ -304,23 +333,18 @@ def stacked_polynomials(
     order: int,
     dt_s: float,
     target: tuple[np.ndarray, np.ndarray] = (np.ones(1), np.ones(1)),
-    lag_steps: int | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """``weights``, ``p_bar`` (and ``r_bar``) of every run's delay, stacked on the last axis, zero-padded."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """``weights`` and ``p_bar`` of every run's delay, stacked on the last axis (``p_bar`` zero-padded)."""
     d = np.asarray(delay_steps, dtype=np.int64)
-    designs = {int(v): predictor_polynomials(int(v), time_constant_s, order, dt_s, target, lag_steps)
-               for v in np.unique(d)}
+    designs = {int(v): predictor_polynomials(int(v), time_constant_s, order, dt_s, target) for v in np.unique(d)}
     width = max(len(p.p_bar) for p in designs.values())
     w_out = np.zeros(d.shape + (MATCH_ORDER,))
     p_out = np.zeros(d.shape + (width,))
-    r_out = None if lag_steps is None else np.zeros(d.shape + (max(len(p.r_bar) for p in designs.values()),))
     for v, des in designs.items():
         rows = d == v
         w_out[rows] = des.weights
         p_out[rows, : len(des.p_bar)] = des.p_bar
-        if r_out is not None:
-            r_out[rows, : len(des.r_bar)] = des.r_bar
-    return w_out, p_out, r_out
+    return w_out, p_out
 
 
 def robust_time_constant_s(
