@@ -24,7 +24,11 @@ calls a response stable when it shrinks by half within a second (a dominant
 time constant under 1.44 s; the PID's design region Re s <= -2.5 rad/s shrinks
 by e^-2.5 = 0.08). A rate-limited limit cycle (PID past its delay margin, a
 2.3 mm cycle of ~75 ms period on the double lane change at 0.01 s on both
-paths) keeps its amplitude: ratio ~ 1, dozens of extrema.
+paths) keeps its amplitude: ratio ~ 1, dozens of extrema. The window bounds
+what can be told apart: an oscillation slower than ~1 Hz shows fewer than
+:data:`MIN_EXTREMA` extrema and is judged as a drift or a convergence, and an
+envelope changing by less than a factor 2 per second (``|growth rate| < 0.69 /s``)
+as a limit cycle.
 """
 
 from __future__ import annotations
