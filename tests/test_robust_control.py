@@ -114,6 +114,17 @@ def test_the_deintegrated_model_is_the_second_difference_of_the_nominal_model():
     np.testing.assert_allclose(lfilter(num, den, u), g, rtol=0, atol=1e6 * EPS * np.max(np.abs(g)))
 
 
+@pytest.mark.parametrize("name", ["fsp_pid", "rcdob_pid"])
+def test_the_predictors_refuse_a_speed_above_the_critical_one(name):
+    """Above V_crit = 14.97 m/s the single-track block is unstable: no stable de-integrated model."""
+    from hil.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="critical speed") as info:
+        make_controller(name, speed_mps=16.0, known_delay_steps=100)
+    assert "\n" not in str(info.value)
+    make_controller(name, speed_mps=14.0, known_delay_steps=100)
+
+
 def test_the_time_constant_rule_grows_with_the_delay_uncertainty_and_the_delay():
     pid = make_controller("pid", speed_mps=V)
     tf = {(k, d): robust_time_constant_s(pid=pid, model=MODEL, delay_steps=d, spec=RobustFilterSpec(delay_uncertainty=k))
@@ -248,6 +259,23 @@ def test_the_robust_cdob_reduces_to_the_modified_cdob_when_the_plant_is_the_mode
     assert np.max(np.abs(fb1 - fb0)) <= bound_fb
     assert np.max(np.abs(u1 - u0)) <= 100 * bound_fb
     assert np.max(np.abs(y1 - y0)) <= 100 * bound_fb
+
+
+def test_the_modified_cdob_leaves_a_steering_bias_to_the_open_loop_plant():
+    """Where the paper's method breaks: Y_fb = Q Yh + (1 - Q) Y is the model's output below 1000 rad/s,
+    so a bias q is not rejected; e_y is the plant's open-loop response, q (K0 t^2 / 2 + K1 t + ...),
+    with G_n(s) = K0 / s^2 + K1 / s + ... (259.9 m after 20 s; the matrix measures 259.8 m)."""
+    num, den = PathTrackingModel.at_speed(V).transfer_function()
+    k0 = num[-1] / den[-3]
+    k1 = (num[-2] * den[-3] - num[-1] * den[-4]) / den[-3] ** 2
+    steps, q = 10000, 0.02
+    w = np.zeros((steps, 3))
+    w[:, 0] = q
+    y, _, _ = _loop(make_controller("cdob_pid", speed_mps=V), steps=steps, fwd=100, w=w)
+    t = steps * DT
+    # The neglected terms: the constant of the expansion and the feedback through 1 - Q (~1e-3 s
+    # of group delay), both O(1/t) relative to the leading terms here.
+    assert y[-1] == pytest.approx(q * (k0 * t**2 / 2 + k1 * t), rel=1e-2)
 
 
 def test_the_robust_cdob_rejects_a_steering_bias_the_modified_cdob_never_sees():

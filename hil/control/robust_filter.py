@@ -195,6 +195,11 @@ class DeintegratedModel:
 
     def __init__(self, model: DiscreteModel, batch_shape: tuple[int, ...] = ()) -> None:
         a_d, b = model.a_d, model.b_u_d
+        if np.max(np.abs(np.linalg.eigvals(a_d[:2, :2]))) >= 1.0:
+            c = model.continuous
+            raise ConfigError(f"the single-track model is unstable at {c.speed_mps:g} m/s (critical speed "
+                              f"{c.params.critical_speed_mps():.2f} m/s): the predictor controllers need a stable "
+                              "de-integrated model")
         self._a2 = np.ascontiguousarray(a_d[:2, :2].T)  # z @ A2d^T
         self._bz = np.array(b[:2])
         c0, c1 = a_d[2, :2], a_d[3, :2]
