@@ -365,6 +365,8 @@ class DiscretePlant:
             cols[4, 0] = 1.0 / lag_s
         big = np.zeros((n + 5, n + 5))
         big[:n, :n], big[:n, n:] = a, cols
+        from scipy.linalg import expm  # here, not at import (see PathTrackingModel.discretize)
+
         phi = expm(big * dt_s)
         self.n_states = n
         self._full = np.vstack([phi[:n, :n].T, phi[:n, n:].T])  # z = [x, u, rho, w] -> x[k+1]

@@ -97,8 +97,8 @@ def test_the_simulator_feeds_the_round_trip_the_plant_would_echo(name):
     update (0.1 s, while the path is still straight), so the run equals one told 0.17 s."""
     p = get_path("single_lane_change")
     cfg = ControllerConfig(robust=RobustFilterSpec(time_constant_s=0.15))  # one T_f for both runs
-    told = RunSpec(p, name, 0.15, 0.02, known_delay_s=0.1, estimate_delay=True)
-    known = RunSpec(p, name, 0.15, 0.02, known_delay_s=0.17)
+    told = RunSpec(p, name, 0.15, 0.02, known_delay_steps=100, estimate_delay=True)
+    known = RunSpec(p, name, 0.15, 0.02, known_delay_steps=170)
     res = simulate([told, known], config=cfg, settle_s=0.5)
     # The estimator switches at step 99; the path's curvature is ~1e-18 /m before 2.5 s, so what
     # the two runs differ by before the switch is rounding-level and decays.

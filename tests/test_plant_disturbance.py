@@ -57,7 +57,7 @@ def test_a_vanishing_lag_approaches_the_plant_without_one():
 
 
 def test_a_plant_equal_to_the_nominal_model_changes_nothing():
-    base = simulate([RunSpec(SLC, "cdob_pid", 0.1)], settle_s=0.5)
+    base = simulate([RunSpec(SLC, "cdob_pid", 0.1)], settle_s=0.5, engine="objects")
     same = simulate([RunSpec(SLC, "cdob_pid", 0.1, plant=PlantSpec(params=TABLE1, speed_mps=10.0))], settle_s=0.5)
     np.testing.assert_array_equal(base.e_y_m, same.e_y_m)
 

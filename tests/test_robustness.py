@@ -1,4 +1,4 @@
-"""Claims about the robustness matrix: the gateway's per-frame delay rule, the fault set, the CSV and the CLI."""
+"""Claims about the robustness matrix: the gateway's delay models on the command stream, the fault set, the CSV, the CLI."""
 
 import csv
 
@@ -8,13 +8,13 @@ import pytest
 from hil.cli.main import main
 from hil.paths import get_path
 from hil.sim.closed_loop import RunSpec, simulate
+from hil.delay_stream import StreamDelay
 from hil.sim.robustness import (
     CONFIGURED_DELAY_S,
     FAULTS,
     ROBUSTNESS_COLUMNS,
-    AlternatingDelay,
-    FrameDelay,
-    UniformDelay,
+    Fault,
+    alternating_delay,
     goal_report,
     run_robustness,
     write_robustness_csv,
@@ -23,49 +23,26 @@ from hil.sim.robustness import (
 DT = 1e-3
 
 
-def _gateway_rule(frame_steps):
-    """The rule of hil.rig.gateway, frame by frame: release = max(i + d_i, previous release);
-    at plant step m the newest frame released by m is in force (none: the plant's initial 0)."""
-    release, prev = [], -1
-    for i, d in enumerate(frame_steps):
-        prev = max(i + int(d), prev)
-        release.append(prev)
-    steps = []
-    for m in range(len(frame_steps)):
-        newest = max((i for i, r in enumerate(release) if r <= m), default=-1)
-        steps.append(m - newest)
-    return steps
-
-
-@pytest.mark.parametrize("frames", [
-    np.full(300, 20),
-    np.where((np.arange(300) // 50) % 2 == 0, 8, 12),
-    np.random.default_rng(5).integers(5, 16, 300),
-])
-def test_frame_delays_follow_the_gateways_release_rule(frames):
-    table = FrameDelay(frames).table[0]
-    assert table.tolist() == _gateway_rule(frames)
-
-
-def test_a_constant_frame_delay_is_the_simulators_constant_delay():
+def test_a_constant_gateway_delay_is_the_simulators_constant_delay():
     p = get_path("single_lane_change")
     spec = RunSpec(p, "cdob_pid", 0.1)
     n = int(np.ceil(round((spec.duration_s + 0.5) / DT, 6)))
-    framed = simulate([RunSpec(p, "cdob_pid")], settle_s=0.5, delay_fwd=FrameDelay(np.full(n, 100)))
-    np.testing.assert_array_equal(framed.e_y_m, simulate([spec], settle_s=0.5).e_y_m)
+    steps = Fault("c", "c").delay_steps(n, DT)  # the default: the configured 0.1 s, through the stream
+    framed = simulate([RunSpec(p, "cdob_pid")], settle_s=0.5, delay_fwd=StreamDelay(steps), engine="objects")
+    np.testing.assert_array_equal(framed.e_y_m, simulate([spec], settle_s=0.5, engine="objects").e_y_m)
 
 
 def test_the_in_order_rule_holds_a_uniform_delay_near_its_maximum():
-    """Frames may not overtake: the delay in force is max over recent frames of (d_l - age), so
-    U[0.05, 0.15] per frame acts as 0.11-0.15 s."""
-    f = UniformDelay(0.05, 0.15, seed=0)
-    table = FrameDelay(np.rint(f.frame_delays_s(20000, DT) / DT)).table[0, 200:]
+    """Frames may not overtake: the delay in force is the max over recent frames of (d_l - age), so
+    U[0.05, 0.15] per frame acts as ~0.11-0.15 s."""
+    uniform = next(f for f in FAULTS if f.name == "delay_uniform")
+    table = uniform.delay_steps(20000, DT)[200:]
     assert table.min() >= 100 and table.max() <= 150 and np.median(table) > 130
 
 
 def test_the_alternating_delay_switches_every_half_second():
-    d = AlternatingDelay(0.08, 0.12, 0.5).frame_delays_s(2001, DT)
-    assert d[0] == d[499] == 0.08 and d[500] == d[999] == 0.12 and d[1000] == 0.08 and d[2000] == 0.08
+    d = alternating_delay(0.08, 0.12, 0.5).build(None)
+    assert [d.sample(t) for t in (0.0, 0.499, 0.5, 0.999, 1.0, 19.999)] == [0.08, 0.08, 0.12, 0.12, 0.08, 0.12]
 
 
 def test_the_fault_set_is_issue_8s():
@@ -102,7 +79,7 @@ def test_the_cli_runs_a_subset_and_refuses_bad_selections(tmp_path, capsys):
     for argv, fragment in [(["--robustness", "--fault", "meteor"], "unknown fault"),
                            (["--robustness", "--controller", "lqr"], "unknown controller"),
                            (["--paper", "--fault", "none"], "--robustness"),
-                           (["--paper", "--robustness"], "exactly one")]:
+                           (["--paper", "--robustness"], "either --paper")]:
         assert main(["sim", *argv, "--out", str(tmp_path / "x")]) == 2
         err = capsys.readouterr().err.strip()
         assert fragment in err and "\n" not in err

@@ -45,7 +45,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.paper + args.robustness + bool(args.scenario) != 1:
-        raise ConfigError("give exactly one of --paper, --robustness or a scenario file")
+        raise ConfigError("give either --paper or one scenario file, or --robustness")
     if (args.controller or args.fault) and not args.robustness:
         raise ConfigError("--controller and --fault select rows and columns of --robustness")
     if args.paper:

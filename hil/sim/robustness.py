@@ -6,15 +6,14 @@ takes 11.02 s, the rest is straight run-out). The faults are data
 (:data:`FAULTS`): the plant differs from the nominal model, an unknown
 disturbance acts, or the delay is not the configured 0.1 s.
 
-Time-varying delays follow the rig gateway's per-frame rule
-(:mod:`hil.rig.gateway`): the command frame sent at step ``i`` draws a delay
-``d_i``, is released at ``r_i = max(i + round(d_i / dt), r_(i-1))`` (never
-before the previous frame of its ID), and the plant applies the newest frame
-released, so at plant step ``m`` the delay is ``m - max{i : r_i <= m}``
-(:class:`FrameDelay`). Under that rule a uniform 0.05-0.15 s per-frame delay is
-held back by the in-order rule to 0.111-0.150 s (median 0.139 s). The draws
-are seeded; they are not the gateway's own sequence (the gateway also draws
-for the heartbeats it forwards).
+Every fault's input delay is a gateway delay model (:class:`~hil.scenario.DelaySpec`)
+run on the command stream exactly as the rig's gateway runs it
+(:class:`hil.delay_stream.FrameStream`: same models, same per-stream seeded
+generator, per-ID order, E2E sequence check): the command frame sent at step
+``i`` draws ``d_i`` and is released at ``r_i = max(i + round(d_i / dt), r_(i-1))``,
+and the plant applies the newest frame released. Under that rule a uniform
+0.05-0.15 s per-frame delay is held back to 0.111-0.150 s (median 0.139 s):
+a frame may not overtake a late one.
 
 ``hil sim --robustness --out DIR`` writes ``DIR/robustness.csv`` (one row per
 run) and the figures of :mod:`hil.sim.robustness_plots`.
@@ -30,15 +29,16 @@ from pathlib import Path as FsPath
 
 import numpy as np
 
+from hil.can.codec import load_dbc
 from hil.control.factory import ControllerConfig
-from hil.delay import DelayModel
+from hil.delay_stream import FrameStream, StreamDelay
 from hil.disturbance import Constant, Disturbance, Step
-from hil.errors import ConfigError, SimulationError
 from hil.model import TABLE1, PlantSpec
+from hil.scenario import DelaySpec, LossSpec
 from hil.sim.closed_loop import ProgressFn, RunSpec, SimResult, simulate
 
 __all__ = [
-    "FrameDelay", "AlternatingDelay", "UniformDelay", "Fault", "FAULTS", "CONTROLLERS", "GOALS",
+    "alternating_delay", "Fault", "FAULTS", "CONTROLLERS", "GOALS",
     "RobustnessMatrix", "run_robustness", "run_estimator_study", "write_robustness_csv", "goal_report",
     "table_text", "row_label",
     "ROBUSTNESS_COLUMNS",
@@ -48,79 +48,33 @@ __all__ = [
 RUN_S, SPEED_MPS, CONFIGURED_DELAY_S, PATH = 20.0, 10.0, 0.1, "single_lane_change"
 
 
-class FrameDelay(DelayModel):
-    """Per-frame delays under the gateway's release rule, as a per-step :class:`~hil.delay.DelayModel`.
-
-    Parameters
-    ----------
-    frame_steps
-        Delay in steps of the frame sent at each step, shape ``(n,)`` or ``(B, n)``.
-    """
-
-    def __init__(self, frame_steps: np.ndarray) -> None:
-        d = np.atleast_2d(np.asarray(frame_steps, dtype=np.int64))
-        if np.any(d < 0):
-            raise ConfigError("frame delays must not be negative")
-        n = d.shape[-1]
-        release = np.maximum.accumulate(np.arange(n) + d, axis=-1)
-        m = np.arange(n)
-        newest = np.stack([np.searchsorted(r, m, side="right") - 1 for r in release])
-        self.table = m - newest  # m + 1 where nothing is released yet: the plant holds its initial 0
-        self._max = int(self.table.max(initial=0))
-
-    def steps_at(self, k: int) -> np.ndarray:
-        if k >= self.table.shape[-1]:
-            raise SimulationError(f"frame delays cover {self.table.shape[-1]} steps, step {k} asked for")
-        return self.table[:, k]
-
-    @property
-    def max_steps(self) -> int:
-        return self._max
-
-
-@dataclass(frozen=True)
-class AlternatingDelay:
-    """``low_s`` for ``t`` in ``[0, period)``, ``high_s`` in ``[period, 2 period)``, and so on."""
-
-    low_s: float
-    high_s: float
-    period_s: float
-
-    def frame_delays_s(self, n: int, dt_s: float) -> np.ndarray:
-        t = np.arange(n) * dt_s
-        return np.where(np.floor(t / self.period_s + 1e-9) % 2 == 0, self.low_s, self.high_s)
-
-
-@dataclass(frozen=True)
-class UniformDelay:
-    """``d ~ U[min_s, max_s]`` per frame, seeded."""
-
-    min_s: float
-    max_s: float
-    seed: int = 0
-
-    def frame_delays_s(self, n: int, dt_s: float) -> np.ndarray:
-        return np.random.default_rng(self.seed).uniform(self.min_s, self.max_s, n)
+def alternating_delay(low_s: float, high_s: float, period_s: float, run_s: float = RUN_S) -> DelaySpec:
+    """A gateway trace (``hold``): ``low_s`` on ``[0, period)``, ``high_s`` on ``[period, 2 period)``, ..."""
+    t = tuple(i * period_s for i in range(math.ceil(run_s / period_s) + 1))
+    return DelaySpec(kind="trace", interpolation="hold", trace_t_s=t,
+                     trace_delay_s=tuple(low_s if i % 2 == 0 else high_s for i in range(len(t))))
 
 
 @dataclass(frozen=True)
 class Fault:
     """One column of the matrix: what differs from the nominal case.
 
-    ``delay_s`` is the true constant input delay unless ``frame_delay`` gives a
-    time-varying one; the controllers are always told :data:`CONFIGURED_DELAY_S`.
+    ``delay`` is the gateway's ECU -> plant delay model; the controllers are always
+    told :data:`CONFIGURED_DELAY_S`.
     """
 
     name: str
     label: str
     plant: PlantSpec = field(default_factory=PlantSpec)
     disturbance: Disturbance | None = None
-    delay_s: float = CONFIGURED_DELAY_S
-    frame_delay: AlternatingDelay | UniformDelay | None = None
+    delay: DelaySpec = DelaySpec.constant(CONFIGURED_DELAY_S)
 
-    def frame_steps(self, n: int, dt_s: float) -> np.ndarray:
-        d = self.frame_delay.frame_delays_s(n, dt_s) if self.frame_delay else np.full(n, self.delay_s)
-        return np.rint(d / dt_s).astype(np.int64)  # round half to even, as the gateway's round()
+    def delay_steps(self, n_steps: int, dt_s: float, seed: int = 0) -> np.ndarray:
+        """The plant's input delay per step: the command stream through the gateway's model."""
+        frame_id = load_dbc().get_message_by_name("STEERING_CMD").frame_id
+        stream = FrameStream.simulate(self.delay, LossSpec(), seed=seed, direction="fwd", frame_id=frame_id,
+                                      n_steps=n_steps, dt_s=dt_s)
+        return stream.delay_steps()
 
 
 _SOFT = replace(TABLE1, c_f_n_per_rad=0.8 * TABLE1.c_f_n_per_rad, c_r_n_per_rad=0.8 * TABLE1.c_r_n_per_rad)
@@ -131,9 +85,9 @@ FAULTS: tuple[Fault, ...] = (
     Fault("steering_bias", "steering bias 0.02 rad from t = 0",
           disturbance=Disturbance(steering_offset_rad=Constant(0.02))),
     Fault("stiffness_0p8", "C_f, C_r x 0.8 in the plant", plant=PlantSpec(params=_SOFT)),
-    Fault("delay_alternating", "delay 0.08 <-> 0.12 s every 0.5 s", frame_delay=AlternatingDelay(0.08, 0.12, 0.5)),
-    Fault("delay_uniform", "uniform 0.05-0.15 s per frame", frame_delay=UniformDelay(0.05, 0.15, seed=0)),
-    Fault("delay_0p15", "true delay 0.15 s, 0.1 s configured", delay_s=0.15),
+    Fault("delay_alternating", "delay 0.08 <-> 0.12 s every 0.5 s", delay=alternating_delay(0.08, 0.12, 0.5)),
+    Fault("delay_uniform", "uniform 0.05-0.15 s per frame", delay=DelaySpec(kind="uniform", min_s=0.05, max_s=0.15)),
+    Fault("delay_0p15", "true delay 0.15 s, 0.1 s configured", delay=DelaySpec.constant(0.15)),
     Fault("yaw_moment_step", "500 N m yaw-moment step at 12 s", disturbance=Disturbance(yaw_moment_n_m=Step(12.0, 500.0))),
 )
 
@@ -186,16 +140,19 @@ def run_robustness(
     dt = config.dt_s
     settle = RUN_S - path.length_m / SPEED_MPS
     n = math.ceil(round(RUN_S / dt, 6))
-    cells, specs, frames = [], [], []
+    known = round(CONFIGURED_DELAY_S / dt)
+    steps = {f.name: f.delay_steps(n, dt) for f in faults}
+    cells, specs, delays = [], [], []
     for ctrl, est in controllers:
         for f in faults:
             cells.append((ctrl, est, f))
-            specs.append(RunSpec(path=path, controller=ctrl, delay_fwd_s=f.delay_s, speed_mps=SPEED_MPS,
-                                 plant=f.plant, disturbance=f.disturbance, known_delay_s=CONFIGURED_DELAY_S,
+            specs.append(RunSpec(path=path, controller=ctrl, delay_fwd_s=f.delay.nominal_s, speed_mps=SPEED_MPS,
+                                 plant=f.plant, disturbance=f.disturbance, known_delay_steps=known,
                                  estimate_delay=est))
-            frames.append(f.frame_steps(n, dt))
-    result = simulate(specs, config=config, settle_s=settle, delay_fwd=FrameDelay(np.stack(frames)),
-                      progress=progress)
+            delays.append(steps[f.name])
+    # The objects: the faults need the plant, disturbance and estimator inputs the kernel lacks.
+    result = simulate(specs, config=config, settle_s=settle, delay_fwd=StreamDelay(np.stack(delays)),
+                      progress=progress, engine="objects")
     return RobustnessMatrix(cells=cells, result=result)
 
 
