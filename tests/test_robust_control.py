@@ -15,7 +15,6 @@ from hil.control.robust_filter import (
     DeintegratedModel,
     RobustFilterSpec,
     deintegrated_model,
-    lag_weights,
     matching_numerator,
     predictor_polynomials,
     robust_time_constant_s,

@@ -3,7 +3,6 @@
 import csv
 
 import numpy as np
-import pytest
 
 from hil.cli.main import main
 from hil.paths import get_path

@@ -2,18 +2,16 @@
 
 What it is fed. The predictor controllers need the round trip ``D`` in
 controller steps such that the measurement used at step ``k`` reflects the
-commands up to ``u[k - 1 - D]`` (``D = 0`` without delay: the ZOH alone).
-The plant echoes, with each state it publishes, which command it applied over
-the interval that produced that state; the ECU keeps the step at which it
-computed each command, so when it uses at step ``k`` a state whose echoed
-command it computed at step ``j``, it feeds
-
-    D_k = k - 1 - j.
-
-In the simulator (:func:`hil.sim.closed_loop.simulate`) that is
-``D_k = b_k + f_(k - b_k - 1)`` with ``b_k`` the plant->ECU delay of the
-measurement and ``f_m`` the ECU->plant delay of the command in force at plant
-step ``m``; before the first echo there is no sample (pass a negative value).
+commands up to ``u[k - 1 - D]`` (``D = 0`` without delay: the ZOH alone):
+``D_k = k - 1 - j`` when the ECU, at its step ``k``, uses a state whose
+command in force it computed at its step ``j``. In the simulator
+(:func:`hil.sim.closed_loop.simulate`) that is ``D_k = b_k + f_(k - b_k - 1)``
+with ``b_k`` the plant->ECU delay of the measurement and ``f_m`` the ECU->plant
+delay of the command in force at plant step ``m``. On the rig the plant's
+``TRACKING_AUX.CMD_AGE`` is the applied command's own round trip
+``f + b_cmd`` (``b_cmd``: the age of the e_y it was computed from), so
+``D_k = CMD_AGE + b_k - b_cmd``: ``CMD_AGE`` itself while the plant->ECU delay
+is constant. Before the first echo there is no sample (pass a negative value).
 
 The statistic. The midhinge of the last ``window_steps`` samples,
 ``(Q1 + Q3) / 2`` rounded half up, with ``Q1``, ``Q3`` the order statistics

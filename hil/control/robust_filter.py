@@ -123,7 +123,7 @@ class RobustFilterSpec:
         (:meth:`with_estimator`): only the jitter around the estimate is left. 0.2
         covers the fault set's jitter: the alternating delay is +-20 % of its centre,
         and the uniform per-frame delay, held back by the gateway's in-order rule,
-        lies within -20 %/+8 % of its midhinge (0.111-0.150 s around 0.139 s).
+        lies within -22 %/+8 % of its midhinge (0.109-0.150 s around 0.139 s).
     time_constant_s
         ``T_f`` (s) given directly instead of by Eq. (R5).
     """

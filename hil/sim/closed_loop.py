@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hil.control.factory import DELAY_CONTROLLERS, ControllerConfig, check_controller_name, make_controller
-from hil.delay import ConstantDelay, DelayLine, DelayModel, check_delay_s, delay_to_steps
+from hil.delay import ConstantDelay, DelayLine, DelayModel, check_delay_s
 from hil.disturbance import Disturbance
 from hil.errors import ConfigError, SimulationError
 from hil.model import DiscretePlant, PathTrackingModel, PlantSpec
@@ -284,9 +284,9 @@ def simulate(
         raise SimulationError("no runs to simulate")
     dt = config.dt_s
     n_runs = len(runs)
-    back0 = np.broadcast_to(delay_back.steps_at(0), (n_runs,)) if delay_back is not None else \
-        [delay_to_steps(r.delay_back_s, dt, "plant->ECU delay") for r in runs]
-    keys = [_controller_key(r, int(b)) for r, b in zip(runs, back0)]
+    # The robust CDOB's curvature delay: the run's nominal plant->ECU delay (a delay model's
+    # first step is not it: a stream has no frame yet at step 0).
+    keys = [_controller_key(r, round(r.delay_back_s / dt)) for r in runs]
     order = sorted(range(n_runs), key=lambda i: (keys[i][0], keys[i][1], keys[i][2], keys[i][3]))
     inverse = np.argsort(order)
     sruns = [runs[i] for i in order]

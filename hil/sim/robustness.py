@@ -12,7 +12,7 @@ run on the command stream exactly as the rig's gateway runs it
 generator, per-ID order, E2E sequence check): the command frame sent at step
 ``i`` draws ``d_i`` and is released at ``r_i = max(i + round(d_i / dt), r_(i-1))``,
 and the plant applies the newest frame released. Under that rule a uniform
-0.05-0.15 s per-frame delay is held back to 0.111-0.150 s (median 0.139 s):
+0.05-0.15 s per-frame delay is held back to 0.109-0.150 s (median 0.139 s):
 a frame may not overtake a late one.
 
 ``hil sim --robustness --out DIR`` writes ``DIR/robustness.csv`` (one row per
