@@ -27,8 +27,6 @@ class LateralController(ABC):
     dt_s: float
     batch_shape: tuple[int, ...]
 
-    #: Whether the controller has a loop-delay parameter (:meth:`set_delay_steps`).
-    has_delay_parameter: bool = False
     #: A :class:`~hil.control.delay_estimator.DelayEstimator` fed by :meth:`observe_loop_delay`, or None.
     delay_estimator = None
 

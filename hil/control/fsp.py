@@ -83,14 +83,14 @@ class FilteredSmithPredictor(LateralController):
     delay_steps
         Round-trip delay the predictor assumes (steps), scalar or one per run.
     spec
-        Robust filter order, delay uncertainty or time constant.
+        Robust filter order, delay uncertainty or time constant; one ``T_f`` for the
+        whole batch, by the rule (R5) for its largest delay.
     max_delay_steps
         Longest delay :meth:`set_delay_steps` will be given (sizes the history);
         default: the initial delay.
     """
 
     name = "fsp_pid"
-    has_delay_parameter = True
 
     def __init__(self, *, feedback: PidController, model: DiscreteModel, delay_steps: int | np.ndarray,
                  spec: RobustFilterSpec = RobustFilterSpec(), max_delay_steps: int | None = None) -> None:

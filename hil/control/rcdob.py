@@ -108,7 +108,6 @@ class RobustModifiedCdob(LateralController):
     """
 
     name = "rcdob_pid"
-    has_delay_parameter = True
 
     def __init__(self, *, feedback: PidController, model: DiscreteModel, q_filter: QFilter,
                  delay_steps: int | np.ndarray, curvature_delay_steps: int = 0,

@@ -41,7 +41,6 @@ class SmithPredictor(LateralController):
     """
 
     name = "smith"
-    has_delay_parameter = True
 
     def __init__(self, *, feedback: PidController, model: DiscreteModel, delay_steps: int | np.ndarray,
                  max_delay_steps: int | None = None) -> None:
