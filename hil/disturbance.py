@@ -167,34 +167,38 @@ def load_trace(file: str | FsPath, interpolation: str = "linear") -> Trace:
         raise ConfigError(f"disturbance trace {path}: {exc}") from None
 
 
+#: Profile kinds: (class, required keys, optional keys).
 _KINDS = {"constant": (Constant, ("value",), ()),
           "step": (Step, ("t_s", "value"), ("before",)),
           "sine": (Sine, ("amplitude", "frequency_hz"), ("phase_rad", "offset", "start_s")),
-          "trace": (None, ("file",), ("interpolation",))}
+          "trace": (None, ("file",), ())}
 
 
 def profile_from_table(table: Mapping, where: str, base_dir: FsPath | None = None) -> Profile:
     """A profile from a table such as ``{kind = "step", t_s = 12.0, value = 500.0}`` (one-line errors).
 
-    A trace's ``file`` is relative to ``base_dir`` (the scenario's folder).
+    Validated with :class:`hil.toml_table.Table`; a trace's ``file`` is relative to ``base_dir``
+    (the scenario's folder).
     """
-    if not isinstance(table, Mapping):
-        raise ConfigError(f"{where} must be a table with a kind, got {table!r}")
-    kind = table.get("kind")
-    if kind not in _KINDS:
-        raise ConfigError(f"{where}: kind must be one of {', '.join(_KINDS)}, got {kind!r}")
+    from hil.toml_table import MISSING, Table
+
+    t = Table(table, where)
+    if not t.has("kind"):
+        raise ConfigError(f"{where} needs kind = one of {', '.join(_KINDS)}")
+    kind = t.string("kind", choices=tuple(_KINDS))
     cls, required, optional = _KINDS[kind]
-    keys = set(table) - {"kind"}
-    missing = [k for k in required if k not in keys]
-    unknown = sorted(keys - set(required) - set(optional))
-    if missing or unknown:
-        raise ConfigError(f"{where}: {kind} profile " + "; ".join(
-            ([f"missing {', '.join(missing)}"] if missing else []) + ([f"unknown {', '.join(unknown)}"] if unknown else [])))
-    args = {k: table[k] for k in keys}
+    if kind == "trace":
+        f = FsPath(t.string("file"))
+        interpolation = t.string("interpolation", "linear", choices=("linear", "hold"))
+        t.done()
+        try:
+            return load_trace(f if f.is_absolute() or base_dir is None else FsPath(base_dir) / f, interpolation)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+    args = {k: t.number(k, MISSING) for k in required}
+    args.update({k: t.number(k) for k in optional if t.has(k)})
+    t.done()
     try:
-        if kind == "trace":
-            f = FsPath(str(args.pop("file")))
-            return load_trace(f if f.is_absolute() or base_dir is None else FsPath(base_dir) / f, **args)
         return cls(**args)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from None

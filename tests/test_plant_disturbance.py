@@ -166,9 +166,10 @@ def test_trace_files_and_tables_give_one_line_errors(tmp_path):
     assert "row 3" in _error(lambda: load_trace(tmp_path / "back.csv"))
     assert profile_from_table({"kind": "trace", "file": "good.csv"}, "w", tmp_path).values_at(np.array([1.0])) == 2.0
     assert isinstance(profile_from_table({"kind": "step", "t_s": 12.0, "value": 500.0}, "w"), Step)
-    for bad, fragment in [({"kind": "ramp"}, "kind"), ({"kind": "step", "value": 1.0}, "missing t_s"),
-                          ({"kind": "constant", "value": 1.0, "x": 2}, "unknown x"),
-                          ({"kind": "constant", "value": "a"}, "finite number"), ("3", "table")]:
+    # the project's one TOML dialect (hil.toml_table): the same mistake reads the same as everywhere
+    for bad, fragment in [({"kind": "ramp"}, "kind must be one of"), ({"kind": "step", "value": 1.0}, "needs t_s"),
+                          ({"kind": "constant", "value": 1.0, "x": 2}, "unknown key(s) x"),
+                          ({"kind": "constant", "value": "a"}, "must be a number"), ("3", "must be a table")]:
         assert fragment in _error(lambda: profile_from_table(bad, "[disturbance.yaw_moment_n_m]"))
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-__all__ = ["RigCommand", "ControllerMode", "NodeState", "FailsafeReason"]
+__all__ = ["RigCommand", "ControllerMode", "NodeState", "FailsafeReason", "CMD_AGE_NONE", "CMD_COUNTER_NONE"]
 
 
 class RigCommand(IntEnum):
@@ -59,3 +59,10 @@ class FailsafeReason(IntEnum):
     BUS_ERROR = 9
     INTERNAL_ERROR = 10
     TRACKING_LIMIT = 11
+
+
+#: ``TRACKING_AUX.CMD_AGE`` meaning "no command applied" (before the first one, in fail-safe) or an
+#: age of this many steps or more: the signal's largest value.
+CMD_AGE_NONE = 4095
+#: ``TRACKING_AUX.CMD_COUNTER`` meaning "no command applied" (alive counter 15 is invalid in Profile 1).
+CMD_COUNTER_NONE = 15

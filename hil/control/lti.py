@@ -102,8 +102,10 @@ class History:
         n = b.shape[-1]
         if n > self.length:
             raise ValueError(f"numerator of {n} taps exceeds the history of {self.length}")
-        window = self.window(n)
-        return window @ b if b.ndim == 1 else np.einsum("...i,...i->...", window, b)
+        # einsum for one run and a batch alike: the same sum of products in the same order, so the
+        # ECU's scalar controller and the simulator's batched one agree bit for bit (``@`` would
+        # take BLAS's blocked dot for one run only).
+        return np.einsum("...i,...i->...", self.window(n), b)
 
 
 class NormalizedLag:

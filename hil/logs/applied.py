@@ -43,13 +43,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from hil.can.enums import CMD_AGE_NONE, CMD_COUNTER_NONE
 from hil.delay_stream import StreamDelay
 
-__all__ = ["AppliedDelays", "applied_delays", "AppliedComparison", "compare_applied", "CMD_AGE_NONE"]
+__all__ = ["AppliedDelays", "applied_delays", "AppliedComparison", "compare_applied"]
 
-#: ``TRACKING_AUX.CMD_AGE`` meaning "no command (or too old to say)".
-CMD_AGE_NONE = 4095
-_COUNTER_NONE = 15
 _WRAP = 1 << 16
 
 
@@ -166,7 +164,7 @@ def applied_delays(decoded, n_steps: int) -> AppliedDelays:
             notes.append(f"TRACKING_AUX of plant step {last_k + 2} missing from the plant segment's log")
             break
         last_k = k
-        if int(a) >= CMD_AGE_NONE or int(c) == _COUNTER_NONE:
+        if int(a) >= CMD_AGE_NONE or int(c) == CMD_COUNTER_NONE:
             if applied is not None:  # a command was applied before: fail-safe, or a delay too long to say
                 exact = min(exact, k)
                 notes.append(f"plant step {n}: the plant applied no named command (fail-safe, or a loop delay "

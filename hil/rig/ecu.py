@@ -38,7 +38,7 @@ import can
 import numpy as np
 from cantools.database.can import Database
 
-from hil.can.enums import ControllerMode, NodeState
+from hil.can.enums import CMD_AGE_NONE, CMD_COUNTER_NONE, ControllerMode, NodeState
 from hil.control.factory import ControllerConfig, make_controller
 from hil.control.registry import controller_info
 from hil.errors import ConfigError
@@ -81,7 +81,15 @@ class EcuNode(RigNode):
     curvature_source
         ``"path"`` or ``"measured"`` (see the module docstring).
     known_delay_steps
-        Round-trip delay the Smith predictor is told (steps); ignored by the others.
+        Round-trip delay a predictor is told (steps; with ``estimate_delay`` its first estimate);
+        ignored by the others.
+    estimate_delay
+        A predictor estimates the loop delay online from the ``CMD_AGE`` the plant reports in
+        ``TRACKING_AUX``: at every step the newest one, once, if a newer one arrived (else
+        nothing, -1), as :func:`hil.sim.closed_loop.simulate` does.
+    curvature_delay_steps
+        The robust CDOB's delay of the known curvature in its model (steps; the nominal
+        plant -> ECU delay with ``curvature_source = "path"``).
     config
         Receive checks and fail-safe rules.
     settle_s
@@ -104,6 +112,8 @@ class EcuNode(RigNode):
         controller_config: ControllerConfig = ControllerConfig(),
         curvature_source: str = "path",
         known_delay_steps: int = 0,
+        estimate_delay: bool = False,
+        curvature_delay_steps: int = 0,
         config: EcuConfig = EcuConfig(),
         settle_s: float = 3.0,
         n_steps: int | None = None,
@@ -126,7 +136,10 @@ class EcuNode(RigNode):
             config=controller_config,
             known_delay_steps=int(known_delay_steps),
             batch_shape=(),
+            estimate_delay=estimate_delay,
+            curvature_delay_steps=int(curvature_delay_steps),
         )
+        self.estimate_delay = bool(estimate_delay)
         dt = controller_config.dt_s
         n = run_steps(path.length_m / self.speed_mps + settle_s, dt) if n_steps is None else int(n_steps)
         # The curvature table exactly as the simulator computes it: rho(V * (k * dt)).
@@ -134,7 +147,7 @@ class EcuNode(RigNode):
         measured = curvature_source == "measured"
         super().__init__(
             dt_s=dt,
-            inputs=("TRACKING_STATE", "TRACKING_AUX") if measured else ("TRACKING_STATE",),
+            inputs=("TRACKING_STATE", "TRACKING_AUX") if measured or estimate_delay else ("TRACKING_STATE",),
             guarded=("TRACKING_STATE", "TRACKING_AUX") if measured else ("TRACKING_STATE",),
             input_timeout_s=config.input_timeout_s,
             startup_timeout_s=config.startup_timeout_s,
@@ -155,6 +168,7 @@ class EcuNode(RigNode):
         plan's nominal round trip, :attr:`hil.scenario.RunPlan.round_trip_delay_steps`.
         """
         sc = plan.scenario
+        curvature_delay = plan.back_delay_steps if sc.controller == "rcdob_pid" and sc.curvature_source == "path" else 0
         return cls(
             controller=sc.controller,
             path=plan.path,
@@ -162,6 +176,8 @@ class EcuNode(RigNode):
             controller_config=sc.controller_config(),
             curvature_source=sc.curvature_source,
             known_delay_steps=plan.round_trip_delay_steps if known_delay_steps is None else known_delay_steps,
+            estimate_delay=sc.estimate_delay,
+            curvature_delay_steps=curvature_delay,
             config=plan.ecu if config is None else config,
             n_steps=plan.n_steps,
             db=db,
@@ -175,6 +191,8 @@ class EcuNode(RigNode):
         self.input_step: int | None = None
         self.command_rad = 0.0
         self._fresh = False
+        self._aux: tuple[int, int] | None = None  # (STEP, CMD_AGE) of the newest TRACKING_AUX
+        self._aux_observed: int | None = None
 
     def _accept(self, name: str, values: dict, now_s: float) -> None:
         if name == "TRACKING_STATE":
@@ -182,8 +200,10 @@ class EcuNode(RigNode):
             self.e_y_m = float(values["E_Y"])
             self.input_step = int(values["STEP"])
             self._fresh = True
-        else:  # TRACKING_AUX (measured curvature)
+        else:  # TRACKING_AUX: measured curvature, the loop delay the plant saw
             self.rho_measured_1pm = float(values["RHO_REF"])
+            ok = int(values["CMD_COUNTER"]) != CMD_COUNTER_NONE and int(values["CMD_AGE"]) < CMD_AGE_NONE
+            self._aux = (int(values["STEP"]), int(values["CMD_AGE"]) if ok else -1)
 
     def curvature_at_step(self, n: int) -> float:
         """The path's curvature at the ECU's station of run step ``n``, ``s = V n dt`` (1/m)."""
@@ -199,6 +219,10 @@ class EcuNode(RigNode):
                 self._input_holds += 1
             self._fresh = False
             rho = self.curvature_at_step(n) if self.curvature_source == "path" else self.rho_measured_1pm
+            if self.estimate_delay:  # every step, as the estimator counts steps: -1 when nothing new came
+                new = self._aux is not None and self._aux[0] != self._aux_observed
+                self._aux_observed = self._aux[0] if new else self._aux_observed
+                self.controller.observe_loop_delay(self._aux[1] if new else -1)
             u = float(self.controller.update(self.e_y_m, rho))
             mode = self.mode
         else:

@@ -298,7 +298,7 @@ def run_lockstep(
                 plant.on_frame(m, now)
             if plant.synced_step != k:
                 raise SimulationError(f"lockstep: the plant missed RIG_SYNC({k})")
-            states[k] = plant.x
+            states[k] = plant.x[:4]
             applied[k] = plant.delta_applied_rad
             steer[k] = ecu.command_rad
     finally:

@@ -53,11 +53,11 @@ import can
 import numpy as np
 from cantools.database.can import Database
 
-from hil.can import e2e
 from hil.can.codec import cycle_time_s, quantization_step
-from hil.can.enums import FailsafeReason, NodeState
+from hil.can.enums import CMD_AGE_NONE, CMD_COUNTER_NONE, FailsafeReason, NodeState
 from hil.control.limits import SteeringLimits
-from hil.model import TABLE1, PathTrackingModel, VehicleParams
+from hil.disturbance import Disturbance
+from hil.model import TABLE1, DiscretePlant, SensorSpec, VehicleParams
 from hil.scenario.nodes import PlantConfig
 from hil.rig.node import NodeStats, RigNode
 from hil.scenario.plan import run_steps
@@ -65,8 +65,6 @@ from hil.scenario.plan import run_steps
 __all__ = ["PlantNode", "PlantStats"]
 
 _U16 = 0x10000
-#: ``TRACKING_AUX.CMD_AGE`` meaning "no command" (and the saturation of larger ages).
-_CMD_NONE = 0xFFF
 _PERIODIC = ("VEHICLE_STATE", "VEHICLE_POSE", "PATH_PROGRESS", "ACTUATOR_STATE")
 
 
@@ -106,7 +104,13 @@ class PlantNode(RigNode):
     limits
         Steering limits; the rate limit sets the fail-safe ramp.
     params
-        Vehicle parameters (Table 1).
+        The simulated vehicle's parameters (Table 1 by default; need not be the controller's model).
+    lag_s
+        First-order steering actuator lag (s; 0: none), part of the exact ZOH (:class:`hil.model.DiscretePlant`).
+    disturbance
+        Unknown disturbances acting on the plant (:class:`hil.disturbance.Disturbance`), or ``None``.
+    sensor
+        e_y measurement noise added to the ``E_Y`` the plant sends (:class:`hil.model.SensorSpec`).
     settle_s
         Straight run-out after the path's end (s); sets :attr:`n_steps` when that is not given.
     n_steps
@@ -129,6 +133,9 @@ class PlantNode(RigNode):
         config: PlantConfig = PlantConfig(),
         limits: SteeringLimits = SteeringLimits(),
         params: VehicleParams = TABLE1,
+        lag_s: float = 0.0,
+        disturbance: Disturbance | None = None,
+        sensor: SensorSpec = SensorSpec(),
         settle_s: float = 3.0,
         n_steps: int | None = None,
         db: Database | None = None,
@@ -137,12 +144,18 @@ class PlantNode(RigNode):
         self.path = path
         self.config = config
         self.limits = limits
-        self.model = PathTrackingModel.at_speed(speed_mps, params).discretize(dt_s)
-        self.speed_mps = self.model.continuous.speed_mps
-        self.preview_distance_m = self.model.continuous.preview_distance_m
+        self.model = DiscretePlant(params, speed_mps, dt_s, lag_s)
+        self.params = params
+        self.speed_mps = self.model.model.speed_mps
+        self.preview_distance_m = self.model.model.preview_distance_m
         self.n_steps = run_steps(path.length_m / self.speed_mps + settle_s, dt_s) if n_steps is None else int(n_steps)
-        # The curvature table exactly as the simulator computes it: rho(V * (k * dt)).
-        self._rho_table = np.asarray(path.curvature_at(self.speed_mps * (np.arange(self.n_steps + 1) * dt_s)))
+        # The exogenous inputs exactly as the simulator computes them (hil.sim.closed_loop._exogenous):
+        # the curvature rho(V * (k * dt)), the disturbance inputs at t_k = k dt, the sensor noise.
+        t = np.arange(self.n_steps + 1) * dt_s
+        self._rho_table = np.asarray(path.curvature_at(self.speed_mps * t))
+        active = disturbance is not None and disturbance.active
+        self._w_table = disturbance.inputs(t, params.mass_kg) if active else None
+        self._noise = sensor.noise(self.n_steps + 1).tolist() if sensor.e_y_noise_std_m > 0 else None
         self._rho_list = self._rho_table.tolist()
         super().__init__(
             dt_s=dt_s,
@@ -170,11 +183,13 @@ class PlantNode(RigNode):
                   run_id: int | None = None) -> PlantNode:
         """The plant of a :class:`hil.scenario.RunPlan` (its ``[plant]`` table unless ``config`` is given)."""
         sc = plan.scenario
-        return cls(path=plan.path, speed_mps=sc.speed_mps, dt_s=plan.dt_s, config=plan.plant if config is None else config,
-                   limits=sc.limits, n_steps=plan.n_steps, db=db, run_id=run_id)
+        return cls(path=plan.path, speed_mps=sc.plant_speed_mps, dt_s=plan.dt_s,
+                   config=plan.plant if config is None else config, limits=sc.limits, params=sc.plant_params,
+                   lag_s=sc.plant_spec.actuator.lag_s, disturbance=sc.disturbance, sensor=sc.plant_spec.sensor,
+                   n_steps=plan.n_steps, db=db, run_id=run_id)
 
     def _reset_node(self) -> None:
-        self.x = np.zeros(4)
+        self.x = np.zeros(self.model.n_states)
         self._x_step = 0
         self.delta_applied_rad = 0.0
         self.command_rad = 0.0
@@ -209,6 +224,19 @@ class PlantNode(RigNode):
             return self._rho_list[k]
         return float(self.path.curvature_at(self.speed_mps * (k * self.dt_s)))
 
+    def _disturbance_at(self, k: int) -> np.ndarray | None:
+        """The disturbance inputs held over ``[k, k+1]`` (``None``: undisturbed)."""
+        if self._w_table is None:
+            return None
+        return self._w_table[min(k, len(self._w_table) - 1)]
+
+    def measured_e_y_m(self, n: int) -> float:
+        """The ``e_y`` the plant's sensor reports at step ``n``: the state plus the sensor noise (m)."""
+        e = float(self.x[3])
+        if self._noise is not None and 0 <= n < len(self._noise):
+            e = e + self._noise[n]
+        return e
+
     def _interval_command(self) -> float:
         if self.state == NodeState.RUNNING:
             if not self._fresh and self.command_step is not None:
@@ -225,7 +253,7 @@ class PlantNode(RigNode):
         self._check_freshness(now_s)
         while self._x_step < n:
             u = self._interval_command()
-            self.x = self.model.step(self.x, u, self.curvature_at_step(self._x_step))
+            self.x = self.model.step(self.x, u, self.curvature_at_step(self._x_step), self._disturbance_at(self._x_step))
             self.delta_applied_rad = u
             self._x_step += 1
         x = self.x
@@ -237,17 +265,18 @@ class PlantNode(RigNode):
             if n % every == phase:
                 frames.append(enc.encode(name, self._periodic_values(name, n)))
         step16 = n % _U16
-        frames.append(enc.encode("TRACKING_STATE", {"E_Y": _finite(x[3]), "DPSI_P": _finite(x[2]), "STEP": step16}))
+        frames.append(enc.encode("TRACKING_STATE", {"E_Y": _finite(self.measured_e_y_m(n)), "DPSI_P": _finite(x[2]),
+                                                    "STEP": step16}))
         frames.append(enc.encode("TRACKING_AUX", {"RHO_REF": self.curvature_at_step(n), **self._applied_values(n),
                                                   "STEP": step16}))
         return frames
 
     def _applied_values(self, n: int) -> dict:
         """Which command was applied over ``[n-1, n]``: ``CMD_COUNTER`` and ``CMD_AGE`` of ``TRACKING_AUX``."""
-        age, counter = _CMD_NONE, e2e.COUNTER_MODULO
+        age, counter = CMD_AGE_NONE, CMD_COUNTER_NONE
         if n >= 1 and self.applied_command is not None:
             echo, counter = self.applied_command
-            age = min((n - 1 - echo) % _U16, _CMD_NONE)
+            age = min((n - 1 - echo) % _U16, CMD_AGE_NONE)
         return {"CMD_COUNTER": counter, "CMD_AGE": age}
 
     def station_m(self, n: int) -> float:

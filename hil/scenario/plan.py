@@ -7,7 +7,7 @@ process, the orchestrator, resim and the log analysis take their derived
 figures from it and from nowhere else:
 
 ``duration_s``
-    ``--duration``, else ``[rig].duration_s``, else path length / speed + ``settle_s``
+    ``--duration``, else ``[rig].duration_s``, else path length / the plant's speed + ``settle_s``
     (the run the offline simulator runs);
 ``n_steps``
     ``ceil(duration / dt)`` (:func:`run_steps`);
@@ -157,10 +157,11 @@ def plan_run(scenario: Scenario, *, clock: str | None = None, duration_s: float 
     if duration_s is not None and not (isinstance(duration_s, (int, float)) and 0 < duration_s <= MAX_DURATION_S):
         raise ConfigError(f"duration must be > 0 and <= {MAX_DURATION_S:g} s, got {duration_s!r}")
     path = scenario.build_path() if path is None else path
-    duration = duration_s or scenario.rig.duration_s or path.length_m / scenario.speed_mps + scenario.settle_s
+    speed = scenario.plant_speed_mps
+    duration = duration_s or scenario.rig.duration_s or path.length_m / speed + scenario.settle_s
     if not duration <= MAX_DURATION_S:
         raise ConfigError(f"{where}: the run would last {duration:.4g} s (path {path.length_m:.4g} m at "
-                          f"{scenario.speed_mps:g} m/s); at most {MAX_DURATION_S:g} s")
+                          f"{speed:g} m/s); at most {MAX_DURATION_S:g} s")
     n_steps = run_steps(duration, scenario.dt_s)
     if n_steps > MAX_STEPS:
         raise ConfigError(f"{where}: {n_steps} steps ({duration:.4g} s at {scenario.rate_hz:g} Hz); "

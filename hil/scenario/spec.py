@@ -18,6 +18,7 @@ an unknown key is an error in both. Example (``rig/scenarios/*.toml``)::
     name = "cdob_pid"           # hil.control.registry.CONTROLLER_NAMES
     rate_hz = 1000.0
     curvature_source = "path"   # path | measured
+    estimate_delay = false      # predictors: estimate the loop delay online (TRACKING_AUX.CMD_AGE)
 
     [delay]                     # constant delays (hil.scenario.gateway)
     fwd_s = 0.1                 # ECU -> plant (the paper's input delay, Fig. 5a)
@@ -27,6 +28,8 @@ an unknown key is an error in both. Example (``rig/scenarios/*.toml``)::
     max_angle_rad = 0.5
     max_rate_rad_s = 1.0
 
+    [controller.model]          # the controller's nominal model, [plant.vehicle] the plant's,
+    [plant.vehicle]             # [plant.actuator], [plant.sensor], [disturbance]: hil.scenario.vehicle
     [gateway]                   # per-frame delay/loss models (hil.scenario.gateway)
     [rig]                       # clock, duration (hil.scenario.nodes)
     [plant]                     # plant receive checks and fail-safe (hil.scenario.nodes)
@@ -44,10 +47,13 @@ from pathlib import Path as FsPath
 from typing import Any
 
 from hil.control.limits import SteeringLimits
-from hil.control.registry import CONTROLLER_NAMES
+from hil.control.registry import CONTROLLER_NAMES, controller_info
+from hil.disturbance import Disturbance
 from hil.errors import ConfigError, HilError
+from hil.model import TABLE1, PlantSpec, VehicleParams
 from hil.scenario.gateway import GatewayConfig, parse_delay_table, parse_gateway_table
 from hil.scenario.nodes import EcuConfig, PlantConfig, RigConfig, parse_ecu_table, parse_plant_table, parse_rig_table
+from hil.scenario.vehicle import parse_disturbance_table, parse_model_table, parse_plant_vehicle
 from hil.toml_table import Table, load_toml
 
 __all__ = ["Scenario", "load_scenario", "parse_scenario", "CURVATURE_SOURCES", "MAX_RATE_HZ"]
@@ -69,9 +75,17 @@ class Scenario:
     path_spec
         The ``[path]`` table, handed to :func:`hil.paths.path_from_spec`.
     speed_mps
-        Constant vehicle speed (m/s).
+        Constant vehicle speed the controller is designed for (m/s); the plant's may differ.
     controller
         Controller name (:data:`hil.control.registry.CONTROLLER_NAMES`).
+    estimate_delay
+        Whether a predictor estimates the loop delay online.
+    model
+        The controller's nominal model ``G_n`` (``[controller.model]``, Table 1 by default).
+    plant_spec
+        The simulated vehicle (``[plant.vehicle]``, ``.actuator``, ``.sensor``; the model by default).
+    disturbance
+        Unknown disturbances acting on the plant (``[disturbance]``), or ``None``.
     rate_hz
         Controller (and simulation) rate (Hz).
     curvature_source
@@ -101,7 +115,21 @@ class Scenario:
     rig: RigConfig = field(default_factory=RigConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     ecu: EcuConfig = field(default_factory=EcuConfig)
+    estimate_delay: bool = False
+    model: VehicleParams = TABLE1
+    plant_spec: PlantSpec = field(default_factory=PlantSpec)
+    disturbance: Disturbance | None = None
     source: str | None = None
+
+    @property
+    def plant_params(self) -> VehicleParams:
+        """The simulated vehicle's Table 1 parameters."""
+        return self.plant_spec.resolve(self.model, self.speed_mps)[0]
+
+    @property
+    def plant_speed_mps(self) -> float:
+        """The simulated vehicle's speed (m/s)."""
+        return self.plant_spec.resolve(self.model, self.speed_mps)[1]
 
     @property
     def dt_s(self) -> float:
@@ -122,6 +150,7 @@ class Scenario:
         """The :class:`hil.control.factory.ControllerConfig` of this scenario (step and limits)."""
         from hil.control.factory import ControllerConfig
 
+        overrides.setdefault("params", self.model)
         return ControllerConfig(dt_s=self.dt_s, limits=self.limits, **overrides)
 
     def build_path(self):
@@ -137,14 +166,19 @@ def _check_name(name: str, where: str) -> str:
     return name
 
 
-def _controller(t: Table) -> tuple[str, float, str]:
+def _controller(t: Table) -> tuple[str, float, str, bool, VehicleParams]:
     name = t.string("name", "cdob_pid")
     if name not in CONTROLLER_NAMES:
         raise ConfigError(f"{t.key_name('name')} {name!r} is not one of {', '.join(CONTROLLER_NAMES)}")
     rate = t.number("rate_hz", 1000.0, above=0.0, max=MAX_RATE_HZ)
     source = t.string("curvature_source", "path", choices=CURVATURE_SOURCES)
+    estimate = t.boolean("estimate_delay", False)
+    if estimate and not controller_info(name).uses_delay:
+        delayed = ", ".join(n for n in CONTROLLER_NAMES if controller_info(n).uses_delay)
+        raise ConfigError(f"{t.key_name('estimate_delay')}: {name} has no delay to estimate (predictors: {delayed})")
+    model = parse_model_table(t.table("model"))
     t.done()
-    return name, rate, source
+    return name, rate, source, estimate, model
 
 
 def parse_scenario(data: dict, *, source: str | None = None, default_name: str = "scenario") -> Scenario:
@@ -159,7 +193,7 @@ def parse_scenario(data: dict, *, source: str | None = None, default_name: str =
     vehicle = top.table("vehicle")
     speed = vehicle.number("speed_mps", 10.0, above=0.0)
     vehicle.done()
-    controller, rate, curvature_source = _controller(top.table("controller"))
+    controller, rate, curvature_source, estimate, model = _controller(top.table("controller"))
     fwd_s, back_s = parse_delay_table(top.table("delay"))
     steer = top.table("steering")
     limits = SteeringLimits(
@@ -172,13 +206,18 @@ def parse_scenario(data: dict, *, source: str | None = None, default_name: str =
     gateway = parse_gateway_table(top.raw("gateway", {}), top.table_name("gateway"), delay_fwd_s=fwd_s,
                                   delay_back_s=back_s, base_dir=base_dir)
     rig = parse_rig_table(top.raw("rig", {}), top.table_name("rig"))
-    plant = parse_plant_table(top.raw("plant", {}), top.table_name("plant"))
+    plant_table = top.table("plant")
+    plant = parse_plant_table(None, table=plant_table)
+    plant_spec = parse_plant_vehicle(plant_table, model)
+    plant_table.done()
     ecu = parse_ecu_table(top.raw("ecu", {}), top.table_name("ecu"))
+    disturbance = parse_disturbance_table(top.table("disturbance"), base_dir)
     top.done()
     return Scenario(
         name=name, description=description, path_spec=path_spec, speed_mps=speed, controller=controller,
         rate_hz=rate, curvature_source=curvature_source, limits=limits, settle_s=settle, gateway=gateway,
-        rig=rig, plant=plant, ecu=ecu, source=source,
+        rig=rig, plant=plant, ecu=ecu, estimate_delay=estimate, model=model, plant_spec=plant_spec,
+        disturbance=disturbance, source=source,
     )
 
 

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hil.can.enums import CMD_AGE_NONE
 from hil.control.factory import DELAY_CONTROLLERS, ControllerConfig, check_controller_name, make_controller
 from hil.delay import ConstantDelay, DelayLine, DelayModel, check_delay_s
 from hil.disturbance import Disturbance
@@ -326,7 +327,10 @@ def _loop(groups, plants, rho, w, noise, measured, delays, measurement_quantizer
     back_line = DelayLine((n_runs,), back.max_steps)
     rho_line = DelayLine((n_runs,), rho_delay.max_steps)
     estimating = any(g.estimating for g in groups)
-    f_hist = np.zeros((n_runs, n_max), dtype=np.int64) if estimating else None
+    if estimating:  # what the plant reports in TRACKING_AUX (CMD_AGE) and the newest one the ECU observed
+        echo_hist = np.zeros((n_runs, n_max), dtype=np.int64)
+        age = np.full((n_runs, n_max + 1), -1, dtype=np.int64)
+        observed = np.full(n_runs, -1, dtype=np.int64)
     rows = np.arange(n_runs)
     any_measured = bool(measured.any())
     x = np.zeros((n_runs, width))
@@ -347,9 +351,7 @@ def _loop(groups, plants, rho, w, noise, measured, delays, measurement_quantizer
                 rho_ctrl = np.where(measured, rho_line.push_and_read(rho_k, rho_delay.steps_at(k)), rho_k)
             f_k = fwd.steps_at(k)
             if estimating:
-                f_hist[:, k] = f_k
-                j = k - b_k - 1
-                loop_delay = np.where(j >= 0, b_k + f_hist[rows, np.maximum(j, 0)], -1)
+                loop_delay = _observed_loop_delay(k, f_k, b_k, rho_delay.steps_at(k), echo_hist, age, observed, rows)
             for g in groups if k >= start_step else ():
                 if g.estimating:
                     g.controller.observe_loop_delay(loop_delay[g.rows])
@@ -370,6 +372,28 @@ def _loop(groups, plants, rho, w, noise, measured, delays, measurement_quantizer
     if progress is not None:
         progress(1.0)
     return states, steer
+
+
+def _observed_loop_delay(k, f_k, b_k, aux_k, echo_hist, age, observed, rows) -> np.ndarray:
+    """The loop delay the ECU observes at step ``k`` (``-1``: nothing new), exactly as the rig's ECU does.
+
+    The ECU's command of step ``m`` names the plant step of the ``e_y`` it used,
+    ``echo(m) = m - b(m)`` (``STEERING_CMD.STEP``; 0 before its first input, as the ECU sends).
+    The plant reports at step ``n``, in ``TRACKING_AUX.CMD_AGE``, the loop delay of the command it
+    applied over ``[n-1, n]``, the ECU's command of step ``m = (n - 1) - f(n-1)``:
+    ``CMD_AGE(n) = (n - 1) - echo(m)`` (none before a first command, or from :data:`CMD_AGE_NONE`
+    steps on). The ECU observes the ``CMD_AGE`` of the newest ``TRACKING_AUX`` it has received,
+    once, when a newer one has arrived (``aux_k``: that stream's delay at ``k``).
+    """
+    echo_hist[:, k] = np.maximum(k - b_k, 0)
+    m = k - f_k  # the command the plant applies over [k, k+1]; reported at step n = k + 1
+    reported = np.where(m >= 0, k - echo_hist[rows, np.maximum(m, 0)], -1)
+    age[:, k + 1] = np.where(reported < CMD_AGE_NONE, reported, -1)
+    n_aux = k - aux_k
+    new = (n_aux > observed) & (n_aux >= 0)
+    out = np.where(new, age[rows, np.maximum(n_aux, 0)], -1)
+    observed[:] = np.where(new, n_aux, observed)
+    return out
 
 
 class _Reordered(DelayModel):

@@ -43,7 +43,8 @@ def run_spec(scenario_or_plan, path=None) -> RunSpec:
     sc = plan.scenario
     return RunSpec(path=plan.path, controller=sc.controller, delay_fwd_s=sc.delay_fwd_s,
                    delay_back_s=sc.delay_back_s, speed_mps=sc.speed_mps, curvature_source=sc.curvature_source,
-                   known_delay_steps=plan.round_trip_delay_steps)
+                   known_delay_steps=plan.round_trip_delay_steps, plant=sc.plant_spec, disturbance=sc.disturbance,
+                   estimate_delay=sc.estimate_delay)
 
 
 @dataclass(frozen=True)
