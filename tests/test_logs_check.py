@@ -12,7 +12,7 @@ from hil.cli.main import main
 from hil.errors import ConfigError
 from hil.logs.budget import (EXIT_FAIL, EXIT_NOT_JUDGED, EXIT_PASS, Limit, check_budget, format_table, junit_xml,
                              load_budget, parse_budget)
-from hil.logs.hostprobe import HostProbe
+from hil.rt.hostprobe import HostProbe
 from hil.logs.synth import simulate_realtime_run
 
 XSD = xmlschema.XMLSchema(Path(__file__).parent / "data" / "junit.xsd")

@@ -18,7 +18,7 @@ import pytest
 from hil.can.codec import load_dbc, quantization_step
 from hil.cli.main import main
 from hil.logs.analysis import analyse_run
-from hil.logs.hostprobe import HOST_PROBE_METADATA, read_host_probe
+from hil.rt.hostprobe import HOST_PROBE_METADATA, read_host_probe
 from hil.logs.report import envelope, write_report
 from hil.logs.synth import simulate_realtime_run
 from hil.rt.stats import Distribution

@@ -29,8 +29,6 @@ budget
     Budget TOML, pass/fail per metric, JUnit XML.
 resim
     Closed-loop re-simulation of recorded tracking inputs through a controller.
-hostprobe
-    How a run records the host timing probe, and how it is read back.
 synth
     Deterministic synthetic runs (simulated time) for tests and benchmarks.
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from hil.errors import LogError
 from hil.logs.decode import DecodedLog, Decoder
-from hil.logs.hostprobe import HostProbe, read_host_probe
+from hil.rt.hostprobe import HostProbe, read_host_probe
 from hil.logs.jitter import DelayMatch, NodeTiming, PeriodJitter, match_delays, node_timing, period_jitter
 
 __all__ = ["SENDER_SEGMENT", "DIRECTIONS", "TrackingStats", "SimComparison", "RunAnalysis", "resolve_run",

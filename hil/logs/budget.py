@@ -256,7 +256,7 @@ def check_budget(metrics: Mapping[str, float], budget: Budget | Mapping | str | 
     ----------
     metrics : mapping of str to float
     budget : Budget, dict or path
-    host_probe : hil.logs.hostprobe.HostProbe, optional
+    host_probe : hil.rt.hostprobe.HostProbe, optional
         The run's probe; with ``max_host_noise_p99_s`` in the budget a noisier
         (or missing) probe makes the result *not judged*.
     run : str

@@ -115,7 +115,7 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
         Extra ``hil.run`` metadata.
     """
     from hil.can.codec import load_dbc
-    from hil.logs.hostprobe import HOST_PROBE_METADATA
+    from hil.rt.hostprobe import HOST_PROBE_METADATA
     from hil.mcaplog.timing import TimingBatch
     from hil.mcaplog.writer import RunLogWriter
     from dataclasses import replace

@@ -424,7 +424,7 @@ def run_scenario(options: RunOptions) -> RunResult:
     probe, probe_rt = (None, {})
     if options.probe_s > 0:
         probe, probe_rt = _probe(options)
-        from hil.logs.hostprobe import probe_metadata
+        from hil.rt.hostprobe import probe_metadata
 
         write_stats(run_dir / "host_probe.json", probe_metadata(probe))
         timeout = min(plan.plant.command_timeout_s, plan.ecu.input_timeout_s)
@@ -469,7 +469,7 @@ def run_scenario(options: RunOptions) -> RunResult:
         logger_argv = _hil("log", "--bus", f"ecu={specs['ecu']}", "--bus", f"plant={specs['plant']}",
                            "--out", mcap, "--scenario", options.scenario_file)
         if probe is not None:
-            from hil.logs.hostprobe import HOST_PROBE_METADATA
+            from hil.rt.hostprobe import HOST_PROBE_METADATA
 
             logger_argv += ["--metadata", f"{HOST_PROBE_METADATA}={run_dir / 'host_probe.json'}"]
         children["logger"] = Child("logger", logger_argv, log_path=run_dir / "logs" / "logger.log", env=env)

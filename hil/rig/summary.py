@@ -49,7 +49,7 @@ Keys (SI units; distributions are ``{"n", "p50", "p99", "max", "mean"}``):
 ``failsafe_events``, ``failsafe``
     Fail-safe entries (count; and per node: reason, step, time).
 ``host_probe``
-    :func:`hil.logs.hostprobe.probe_metadata` keys as numbers
+    :func:`hil.rt.hostprobe.probe_metadata` keys as numbers
     (``wake_latency_p50_s``, ``wake_latency_p99_s``, ``wake_latency_max_s``, ``stall_count``, ...).
 ``scenario``, ``clock``, ``bus``, ``status``, ``message``, ``n_steps``, ``duration_s``, ``realtime``, ``processes``, ``notes``.
 """
@@ -252,7 +252,7 @@ def build_summary(run_dir, *, plan, bus: str, probe=None,
     """
     from hil.errors import HilError
     from hil.logs.analysis import analyse_run
-    from hil.logs.hostprobe import probe_metadata
+    from hil.rt.hostprobe import probe_metadata
 
     run_dir = Path(run_dir)
     scenario, clock, n_steps, duration_s = plan.scenario, plan.clock, plan.n_steps, plan.duration_s

@@ -1,5 +1,8 @@
 """How a run records the host timing probe, and how ``hil check`` / ``hil report`` read it back.
 
+In the core (:mod:`hil.rt`) because both sides use it: the run side writes the
+record, the logs side reads it.
+
 ``hil run`` probes the host right before a real-time run
 (:func:`hil.rt.probe.probe_host`, a short cyclictest-style measurement) and
 records the result twice:
