@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path as FsPath
 
-from hil.cli.progress import Progress
+from hil.run.progress import Progress
 from hil.errors import ConfigError
 
 _ENGINE_LABEL = {"kernel": "compiled kernel", "objects": "controller objects"}

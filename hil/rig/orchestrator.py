@@ -541,7 +541,7 @@ def run_scenario(options: RunOptions) -> RunResult:
 def _supervise(monitor: _Monitor, children: dict, options: RunOptions, *, clock: str, n_steps: int, dt_s: float,
                startup_s: float, interrupted: dict, outcome: dict, label: str) -> None:
     """Run until done, a fail-safe (plus grace), a dead process (plus grace), or an interrupt."""
-    from hil.cli.progress import Progress
+    from hil.run.progress import Progress
 
     progress = Progress(f"hil run {label}") if options.progress else None
     nodes = ("gateway", "plant", "ecu")
