@@ -1,6 +1,6 @@
 """The rig as processes: node shells, the lockstep protocol over a bus, and ``hil run`` end to end.
 
-Fast tests drive the shells' loops (:mod:`hil.rig.process`) in threads over python-can
+Fast tests drive the shells' loops (:mod:`hil.run.process`) in threads over python-can
 ``virtual`` buses. The ``rig``-marked tests start ``hil run`` on the embedded bus (broker,
 logger, gateway, plant and ECU as separate processes, SCHED_FIFO where permitted) and judge
 the run only by what it logged, against tolerances derived from figures measured in the same
@@ -31,8 +31,8 @@ from hil.errors import RigProcessError, SimulationError
 from hil.logs.analysis import unwrap_step
 from hil.rig import EcuNode, Gateway, LockstepGateway, PlantNode
 from hil.rig.lockstep import dbc_quantizer, quantization_bound_m
-from hil.rig.process_lockstep import run_gateway_lockstep, run_node_lockstep
-from hil.rig.process import ECU_PHASE, RealtimeOptions, aligned_start_s, \
+from hil.run.process_lockstep import run_gateway_lockstep, run_node_lockstep
+from hil.run.process import ECU_PHASE, RealtimeOptions, aligned_start_s, \
     run_node_realtime
 from hil.scenario import GatewayConfig, load_scenario, plan_run, run_steps
 from hil.sim.closed_loop import simulate
@@ -264,7 +264,7 @@ def test_embedded_bus_send_many_keeps_order_and_wait_fileno_wakes_select_after_a
 
 
 def test_wait_ready_names_the_process_that_did_not_come_up(tmp_path):
-    from hil.rig.orchestrator import Child, wait_ready
+    from hil.run.orchestrator import Child, wait_ready
 
     slow = Child("ecu", [sys.executable, "-c", "import time; time.sleep(30)"], log_path=tmp_path / "ecu.log",
                  env=dict(os.environ))

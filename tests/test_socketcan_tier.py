@@ -537,11 +537,11 @@ def test_canplayer_replay_of_exported_segments_drives_a_plant_and_an_ecu_to_the_
     # that segment's node only (the ECU segment without the ECU's own frames, the plant segment
     # without the plant's); canplayer plays them, merged in time order, with the recorded timing.
     # A fresh PlantNode on vcan1 and EcuNode on vcan0, each driven by the lockstep shell of
-    # hil plant / hil ecu (hil.rig.process.run_node_lockstep), step on the replayed RIG_SYNC ticks.
+    # hil plant / hil ecu (hil.run.process.run_node_lockstep), step on the replayed RIG_SYNC ticks.
     # Deterministic nodes fed the same frames answer with the same frames: every TRACKING_STATE the
     # replayed plant sends and every STEERING_CMD of the replayed ECU decode to exactly the
     # recorded rows (values, counters and CRCs), captured by a second candump.
-    from hil.rig.process import run_node_lockstep
+    from hil.run.process import run_node_lockstep
 
     assert lockstep_run["code"] == 0
     sc = load_scenario(scenarios["lockstep"])

@@ -17,7 +17,7 @@ import argparse
 
 from hil.cli.plant import add_node_arguments, run_node
 
-#: Default phase [periods]; equal to hil.rig.process.ECU_PHASE (not imported: keeps ``hil --help`` fast).
+#: Default phase [periods]; equal to hil.run.process.ECU_PHASE (not imported: keeps ``hil --help`` fast).
 ECU_PHASE = 0.5
 
 

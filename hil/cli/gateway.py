@@ -31,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil.can.bus import open_bus
-    from hil.rig import process, process_lockstep
+    from hil.run import process, process_lockstep
     from hil.rig.gateway import Gateway
     from hil.rig.lockstep import LockstepGateway
 

@@ -62,8 +62,8 @@ def add_node_arguments(p: argparse.ArgumentParser, node: str, *, phase: float, p
 
 
 def realtime_options(args: argparse.Namespace):
-    """:class:`hil.rig.process.RealtimeOptions` from the parsed options."""
-    from hil.rig.process import RealtimeOptions
+    """:class:`hil.run.process.RealtimeOptions` from the parsed options."""
+    from hil.run.process import RealtimeOptions
     from hil.rt.clock import RECOMMENDED_SPIN_S
 
     spin = args.spin_s if args.spin_s is not None else (RECOMMENDED_SPIN_S if args.rt else 0.0)
@@ -83,7 +83,7 @@ def load(args: argparse.Namespace):
 def run_node(args: argparse.Namespace, name: str) -> int:
     """The body of ``hil plant`` and ``hil ecu``: build the node, open its bus, drive it."""
     from hil.can.bus import open_bus
-    from hil.rig import process, process_lockstep
+    from hil.run import process, process_lockstep
 
     process.die_with_parent()
     stop = process.install_stop_handlers()

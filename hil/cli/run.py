@@ -59,7 +59,7 @@ def parse_cpus(items: list[str]) -> dict[str, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.rig.orchestrator import RunOptions, run_scenario
+    from hil.run.orchestrator import RunOptions, run_scenario
 
     if args.probe_s < 0:
         raise ConfigError(f"--probe-s must be >= 0, got {args.probe_s}")

@@ -20,16 +20,8 @@ gateway
 lockstep
     :func:`run_lockstep` and the protocol's gateway half (:class:`LockstepGateway`).
 
-The process side (these modules do open buses and sleep):
-
-process
-    The shared driving loop of a node process: buses, periodic loop, timing, signals.
-orchestrator
-    What ``hil run`` does: broker, processes, readiness, START/STOP, supervision.
-summary
-    ``summary.json`` of a run folder.
-run_report
-    Plots and the readable report of a run folder.
+The process side that drives them (buses, clocks, signals, the orchestrator) is
+:mod:`hil.run`, one floor up.
 
 See docs/rig.md and docs/running.md.
 """

@@ -23,8 +23,8 @@ Sequence (:func:`run_scenario`):
    (plant segment first), stop the children in order ECU, plant, gateway,
    logger last (SIGINT, then SIGTERM, then SIGKILL, with timeouts), stop the
    broker;
-6. write ``summary.json`` (:mod:`hil.rig.summary`) and the plots and report
-   (:mod:`hil.rig.run_report`).
+6. write ``summary.json`` (:mod:`hil.logs.summary`) and the plots and report
+   (:mod:`hil.logs.run_report`).
 
 The run folder ``<out>/<name>/``: ``run.mcap``, ``summary.json``,
 ``host_probe.json``, the report files, ``nodes/<node>.json`` (each node's exit
@@ -220,7 +220,7 @@ class Child:
 def _child_env() -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = _ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    from hil.rig.process import PARENT_PID_ENV
+    from hil.run.process import PARENT_PID_ENV
 
     env[PARENT_PID_ENV] = str(os.getpid())
     env.setdefault("PYTHONUNBUFFERED", "1")
@@ -405,7 +405,7 @@ def run_scenario(options: RunOptions) -> RunResult:
     RigProcessError
         A process did not come up (the run folder then holds its log).
     """
-    from hil.rig.process import write_stats
+    from hil.run.process import write_stats
     from hil.scenario import load_scenario, plan_run
 
     plan = plan_run(load_scenario(options.scenario_file), clock=options.clock, duration_s=options.duration_s)
@@ -501,7 +501,7 @@ def run_scenario(options: RunOptions) -> RunResult:
         monitor = _Monitor({seg: open_bus(spec) for seg, spec in specs.items()}, load_dbc(), run_id=run_id,
                            scenario_id=zlib.crc32(scenario.name.encode()) & 0xFFFF, n_steps=n_steps)
         if clock == "realtime":
-            from hil.rig.process import ECU_PHASE
+            from hil.run.process import ECU_PHASE
 
             # Send START just after the ECU's slot: it reaches the plant before the plant's next slot and
             # the ECU before its own next one, so the ECU's run step n is the plant's step n + ECU_PHASE.
@@ -521,7 +521,7 @@ def run_scenario(options: RunOptions) -> RunResult:
         stop_info = _shutdown(monitor, children, server, drain_s=drain_s)
         for s, h in old_handlers.items():
             signal.signal(s, h)
-    from hil.rig.summary import build_summary
+    from hil.logs.summary import build_summary
 
     elapsed = time.monotonic() - t_start if t_start is not None else 0.0
     summary = build_summary(
@@ -531,7 +531,7 @@ def run_scenario(options: RunOptions) -> RunResult:
         outcome=outcome, monitor_failsafe=monitor.failsafe if monitor else {}, stop_info=stop_info,
     )
     if options.plots:
-        from hil.rig.run_report import write_run_report
+        from hil.logs.run_report import write_run_report
 
         write_run_report(run_dir, summary, scenario=scenario, path=path)
     code = {"ok": 0, "interrupted": 130}.get(outcome["status"], 1)

@@ -2,7 +2,7 @@
 
 Sources: the MCAP (through :func:`hil.logs.analysis.analyse_run`: the frames
 as logged, decoded through the attached DBC), the nodes' exit statistics
-(``nodes/<node>.json``, written by :mod:`hil.rig.process`), the host probe,
+(``nodes/<node>.json``, written by :mod:`hil.run.process`), the host probe,
 and the offline simulator run on the same scenario.
 
 Keys (SI units; distributions are ``{"n", "p50", "p99", "max", "mean"}``):

@@ -42,7 +42,7 @@ misses and timing datagrams are those of any other node.
 Lockstep (``clock = "lockstep"``)
 ---------------------------------
 The per-step protocol of docs/rig.md over the real bus, in simulated time
-``t_k = k dt`` (:mod:`hil.rig.process_lockstep`):
+``t_k = k dt`` (:mod:`hil.run.process_lockstep`):
 the plant steps, the gateway forwards after the plant's last frame
 (``TRACKING_AUX``) and closes the step with ``RIG_SYNC``, the ECU answers
 after it, the gateway forwards after the ECU's last frame (``STEERING_CMD``)
@@ -83,8 +83,8 @@ from hil.errors import ConfigError
 from hil.rt.clock import RECOMMENDED_SPIN_S, MonotonicClock, seconds_to_ns
 from hil.rt.loop import PeriodicLoop
 from hil.rt.setup import configure_realtime
-from hil.rig.bus_io import batch_sender as _batch_sender, receiver as _receiver
-from hil.rig.process_lockstep import Stopped, run_gateway_lockstep, run_node_lockstep
+from hil.run.bus_io import batch_sender as _batch_sender, receiver as _receiver
+from hil.run.process_lockstep import Stopped, run_gateway_lockstep, run_node_lockstep
 
 __all__ = [
     "ECU_PHASE",

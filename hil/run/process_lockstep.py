@@ -1,7 +1,7 @@
 """Lockstep driving loops of the node and gateway processes (protocol: docs/rig.md).
 
-Split from :mod:`hil.rig.process`, which keeps the real-time loops, stop
-handling and ready lines; both use :mod:`hil.rig.bus_io`.
+Split from :mod:`hil.run.process`, which keeps the real-time loops, stop
+handling and ready lines; both use :mod:`hil.run.bus_io`.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import time
 import can
 
 from hil.errors import SimulationError
-from hil.rig.bus_io import batch_sender as _batch_sender, receiver as _receiver
+from hil.run.bus_io import batch_sender as _batch_sender, receiver as _receiver
 
 __all__ = ["Stopped", "run_node_lockstep", "run_gateway_lockstep"]
 
