@@ -264,7 +264,7 @@ def test_embedded_bus_send_many_keeps_order_and_wait_fileno_wakes_select_after_a
 
 
 def test_wait_ready_names_the_process_that_did_not_come_up(tmp_path):
-    from hil.run.orchestrator import Child, wait_ready
+    from hil.run.children import Child, wait_ready
 
     slow = Child("ecu", [sys.executable, "-c", "import time; time.sleep(30)"], log_path=tmp_path / "ecu.log",
                  env=dict(os.environ))

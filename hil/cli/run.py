@@ -6,10 +6,11 @@
 Starts the embedded bus where SocketCAN is missing, then the logger, gateway,
 plant and ECU; probes the host's timing; sends START; shows the progress;
 stops everything cleanly at the end, on a fail-safe, when a process dies or
-on Ctrl-C; writes ``<out>/<name>/`` with ``run.mcap``, ``summary.json``,
-plots and ``report.md``/``report.html``. Exit status 0, 1 if a process died
-or the run stalled (the message names it), 130 when interrupted. See
-docs/running.md.
+on Ctrl-C (or SIGTERM, SIGHUP, SIGQUIT); writes ``<out>/<name>/`` with
+``run.mcap``, ``outcome.json``, ``summary.json``, plots and
+``report.md``/``report.html``. Exit status 0, 1 if a process died, the bus
+broker died, the run stalled or the logger had to be killed (the message
+says which), 130 when interrupted. See docs/running.md.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import sys
 from pathlib import Path
 
 from hil.errors import ConfigError
+from hil.run.options import PIN_TARGETS
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -26,7 +28,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", type=Path, help="scenario TOML file (rig/scenarios/*.toml)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="parent of the run folder (default runs/)")
-    p.add_argument("--name", default=None, help="run folder name (default: the scenario's name)")
+    p.add_argument("--name", default=None,
+                   help="run folder name inside --out, a plain name, not a path (default: the scenario's name)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default=None,
                    help="real time, or lockstep in simulated time (default: the scenario's [rig].clock)")
     p.add_argument("--bus", choices=("auto", "embedded", "socketcan"), default="auto",
@@ -52,25 +55,22 @@ def parse_cpus(items: list[str]) -> dict[str, int]:
     out = {}
     for item in items:
         node, sep, cpu = item.partition("=")
-        if not sep or node not in ("plant", "ecu", "gateway", "broker") or not cpu.isdigit():
+        if not sep or node not in PIN_TARGETS or not cpu.isdigit():
             raise ConfigError(f"--cpu {item!r}: expected NODE=N with NODE plant, ecu, gateway or broker")
         out[node] = int(cpu)
     return out
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.logs.summary import summarize_run
     from hil.run.orchestrator import RunOptions, run_scenario
 
-    if args.probe_s < 0:
-        raise ConfigError(f"--probe-s must be >= 0, got {args.probe_s}")
-    if not args.ready_timeout > 0:
-        raise ConfigError(f"--ready-timeout must be > 0 s, got {args.ready_timeout}")
     options = RunOptions(scenario_file=args.scenario, out_dir=args.out, name=args.name, clock=args.clock,
                          bus=args.bus, rt=args.rt, duration_s=args.duration, plots=not args.no_plots,
                          probe_s=args.probe_s, cpus=parse_cpus(args.cpu), progress=not args.no_progress,
                          ready_timeout_s=args.ready_timeout)
-    result = run_scenario(options)
-    s = result.summary
+    outcome = run_scenario(options)
+    s = summarize_run(outcome, plots=options.plots)
     ey = s.get("max_abs_ey_m")
     off = (s.get("offline") or {}).get("max_abs_ey_m")
     line = (f"hil run: {s['scenario']} ({s['clock']}, {s['bus']}): max |e_y| "
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
             + ", ".join(f"{k} {v}" for k, v in s["deadline_misses"].items())
             + f", frames lost {s['frames_lost']}, fail-safe events {s['failsafe_events']}")
     print(line)
-    print(f"hil run: wrote {result.run_dir}/ (run.mcap, summary.json, report.md)")
-    if result.message:
-        print(f"hil run: {result.message}", file=sys.stderr if result.exit_code else sys.stdout)
-    return result.exit_code
+    print(f"hil run: wrote {outcome.run_dir}/ (run.mcap, summary.json, report.md)")
+    if outcome.message:
+        print(f"hil run: {outcome.message}", file=sys.stderr if outcome.exit_code else sys.stdout)
+    return outcome.exit_code

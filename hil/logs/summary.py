@@ -62,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["build_summary", "rig_trace", "command_age", "distribution", "NODES"]
+__all__ = ["build_summary", "summarize_run", "rig_trace", "command_age", "distribution", "NODES"]
 
 #: The rig's looping processes.
 NODES = ("plant", "ecu", "gateway")
@@ -241,30 +241,48 @@ def _forwarded_not_logged(decoded, gw: dict) -> dict:
     return out
 
 
-def build_summary(run_dir, *, plan, bus: str, probe=None,
-                  probe_realtime: dict | None = None, wall_s: float = 0.0, processes: dict | None = None,
-                  outcome: dict | None = None, monitor_failsafe: dict | None = None,
-                  stop_info: dict | None = None, write: bool = True) -> dict:
-    """Assemble (and write) ``summary.json`` for the run in ``run_dir``; see the module docstring.
+def _host_probe(run_dir: Path, realtime: dict) -> dict | None:
+    """``host_probe.json`` (the ``hil.host_probe`` record's strings) as numbers, with the probe's scheduling."""
+    rec = _read_json(run_dir / "host_probe.json")
+    if not rec:
+        return None
+    out = {}
+    for k, v in rec.items():
+        try:
+            out[k] = int(v) if str(v).lstrip("-").isdigit() else float(v)
+        except (TypeError, ValueError):
+            out[k] = v
+    out["realtime"] = {k: (realtime or {}).get(k) for k in ("sched_policy", "priority")}
+    return out
+
+
+def build_summary(outcome, *, write: bool = True) -> dict:
+    """Assemble (and write) ``summary.json`` for a finished run; see the module docstring.
+
+    Parameters
+    ----------
+    outcome : hil.run.outcome.RunOutcome
+        What the orchestrator returned (or :func:`hil.run.outcome.read_outcome` of the folder); its
+        ``plan`` is used when present, else the run is planned again from its scenario file.
 
     Returns the summary; its ``"_traces"`` entry (not written) holds the
     arrays the plots need.
     """
     from hil.errors import HilError
     from hil.logs.analysis import analyse_run
-    from hil.rt.hostprobe import probe_metadata
 
-    run_dir = Path(run_dir)
+    run_dir = Path(outcome.run_dir)
+    plan = outcome.plan if outcome.plan is not None else _replan(outcome)
     scenario, clock, n_steps, duration_s = plan.scenario, plan.clock, plan.n_steps, plan.duration_s
-    outcome = dict(outcome or {"status": "ok", "message": ""})
     nodes = {n: _read_json(run_dir / "nodes" / f"{n}.json") for n in NODES}
     notes: list[str] = []
     s: dict = {
         "scenario": scenario.name, "scenario_file": scenario.source, "controller": scenario.controller,
-        "clock": clock, "bus": bus, "rate_hz": scenario.rate_hz, "dt_s": scenario.dt_s, "duration_s": duration_s,
-        "n_steps": n_steps, "wall_s": wall_s, "status": outcome.get("status", "ok"),
-        "message": outcome.get("message", ""),
+        "clock": clock, "bus": outcome.bus, "rate_hz": scenario.rate_hz, "dt_s": scenario.dt_s,
+        "duration_s": duration_s, "n_steps": n_steps, "wall_s": outcome.wall_s, "status": outcome.status.value,
+        "message": outcome.message,
     }
+    monitor_failsafe = outcome.failsafe_seen
     traces: dict = {}
     analysis = None
     try:
@@ -372,22 +390,35 @@ def build_summary(run_dir, *, plan, bus: str, probe=None,
     s["failsafe_events"] = len(events)
     s["failsafe"] = events
 
-    if probe is not None:
-        s["host_probe"] = {k: (float(v) if "." in v or "e" in v or "nan" in v or "inf" in v else int(v))
-                           for k, v in probe_metadata(probe).items()}
-        s["host_probe"]["realtime"] = {k: (probe_realtime or {}).get(k) for k in ("sched_policy", "priority")}
-    else:
-        s["host_probe"] = None
-    s["processes"] = processes or {}
-    if stop_info:
-        for n, code in stop_info.items():
-            s["processes"].setdefault(n, {})["final_returncode"] = code
+    s["host_probe"] = _host_probe(run_dir, outcome.probe_realtime)
+    s["processes"] = {n: {"pid": p.pid, "returncode": p.returncode, "exited_by_itself_at_s": p.exited_by_itself_at_s,
+                          "final_returncode": p.final_returncode, "killed": p.killed}
+                      for n, p in outcome.processes.items()}
+    s["log_complete"] = outcome.log_complete
     s["notes"] = notes
     if write:
         (run_dir / "summary.json").write_text(json.dumps(_clean(s), indent=2, allow_nan=False) + "\n",
                                               encoding="utf-8")
     s["_traces"] = traces
     return s
+
+
+def _replan(outcome):
+    """The plan of a run read back from its folder: its scenario file, clock and duration."""
+    from hil.scenario import load_scenario, plan_run
+
+    return plan_run(load_scenario(outcome.scenario_file), clock=outcome.clock, duration_s=outcome.duration_s)
+
+
+def summarize_run(outcome, *, plots: bool = True) -> dict:
+    """What ``hil run`` (and the pytest plugin) do after a run: ``summary.json``, then the plots and the report."""
+    summary = build_summary(outcome)
+    if plots:
+        from hil.logs.run_report import write_run_report
+
+        plan = outcome.plan if outcome.plan is not None else _replan(outcome)
+        write_run_report(outcome.run_dir, summary, scenario=plan.scenario, path=plan.path)
+    return summary
 
 
 def _clean(x):

@@ -1,34 +1,34 @@
 """What ``hil run`` does: the rig's processes started, synchronised, supervised and stopped for one run.
 
-Sequence (:func:`run_scenario`):
+:func:`run_scenario` in four steps, each a function of its own:
 
-1. validate the scenario and plan the run (``load_scenario`` + ``plan_run``:
-   clock, duration, steps, delays), choose the bus (``auto``: SocketCAN where ``vcan0``/``vcan1`` exist, else
-   the embedded bus) and the run length;
-2. probe the host (:func:`hil.rt.probe.probe_host`, ~1 s, under the nodes'
-   scheduling): ``host_probe.json``, later ``summary.json`` and the MCAP's
-   ``hil.host_probe`` record;
-3. start the embedded broker if needed (one process, channels ``vcan0`` =
-   ECU segment and ``vcan1`` = plant segment), then as separate OS processes
-   (``python -m hil.cli.main ...``, each in its own session, told to die with
-   this process): the logger (``hil log``, first, so it records everything
-   and hands its timing address to the nodes), the gateway, the plant and the
-   ECU; wait for every ``ready`` line (a timeout names the process);
-4. send ``RIG_CONTROL`` START on both segments (the gateway does not forward
-   it), repeated every 100 ms as a level; supervise: progress from
-   ``PATH_PROGRESS``, fail-safes from the heartbeats, exits of the children;
-5. end when the plant has run the scenario's steps (lockstep: when the nodes
-   finished), a fail-safe latched (after :attr:`RunOptions.failsafe_grace_s`,
-   so the log shows it), a process died, or on SIGINT/SIGTERM; send STOP
-   (plant segment first), stop the children in order ECU, plant, gateway,
-   logger last (SIGINT, then SIGTERM, then SIGKILL, with timeouts), stop the
-   broker;
-6. write ``summary.json`` (:mod:`hil.logs.summary`) and the plots and report
-   (:mod:`hil.logs.run_report`).
+1. **plan** (:func:`plan_rig`): the scenario validated and planned once
+   (``load_scenario`` + ``plan_run``: clock, duration, steps, delays), the bus
+   chosen (``auto``: SocketCAN where ``vcan0``/``vcan1`` exist, else the
+   embedded bus), the run folder ``<out>/<name>/`` prepared, the host probed
+   (:func:`hil.rt.probe.probe_host`, ~1 s under the nodes' scheduling:
+   ``host_probe.json``, later the MCAP's ``hil.host_probe`` record);
+2. **start** (:meth:`Rig.start`): the embedded broker if needed (channels
+   ``vcan0`` = ECU segment, ``vcan1`` = plant segment), then as separate OS
+   processes (:class:`~hil.run.children.Child`, each in its own session, told
+   to die with this process) the logger (first: it records everything and
+   hands its timing address to the nodes), the gateway, the plant and the ECU;
+   every ``ready`` line awaited (a timeout names the process); ``RIG_CONTROL``
+   START on both segments, repeated every 100 ms as a level;
+3. **supervise** (:func:`supervise`): progress from ``PATH_PROGRESS``,
+   fail-safes from the heartbeats, exits of the children and of the broker;
+   the run ends when the plant has run its steps (lockstep: every node),
+   :attr:`~hil.run.options.RunOptions.failsafe_grace_s` after a fail-safe, a
+   grace after a death (so the peers' reaction is logged), on
+   SIGINT/SIGTERM/SIGHUP/SIGQUIT, or when the plant makes no progress;
+4. **stop** (:meth:`Rig.stop`): STOP on both segments, then the children in
+   :data:`STOP_ORDER` (the gateway not before its longest delay has passed,
+   the logger last and given as long as it makes progress), then the broker.
 
-The run folder ``<out>/<name>/``: ``run.mcap``, ``summary.json``,
-``host_probe.json``, the report files, ``nodes/<node>.json`` (each node's exit
-statistics) and ``logs/<process>.log`` (their stderr).
+The result is a :class:`~hil.run.outcome.RunOutcome` (an enum status, the
+message, the processes), also written as ``outcome.json``. This module makes
+no summary, metric or report: that is the logs floor's
+(:func:`hil.logs.summary.summarize_run`), which ``hil run`` calls next.
 """
 
 from __future__ import annotations
@@ -36,20 +36,21 @@ from __future__ import annotations
 import logging
 import os
 import secrets
-import select
-import shutil
 import signal
-import subprocess
 import sys
 import time
 import zlib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 
-from hil.can.enums import FailsafeReason, NodeState, RigCommand
-from hil.errors import ConfigError, RigProcessError
+from hil.can.enums import RigCommand
+from hil.errors import BusError, ConfigError
+from hil.run.children import Child, child_env, hil_argv, wait_ready
+from hil.run.options import RunOptions, check_run_name, prepare_run_dir
+from hil.run.outcome import ProcessRecord, RunOutcome, RunStatus
 
-__all__ = ["RunOptions", "RunResult", "Child", "run_scenario", "STOP_ORDER"]
+__all__ = ["RunOptions", "RunOutcome", "RunStatus", "Rig", "run_scenario", "plan_rig", "supervise", "STOP_ORDER",
+           "PRIORITIES", "STOP_SIGNALS"]
 
 log = logging.getLogger("hil.run")
 
@@ -57,231 +58,54 @@ log = logging.getLogger("hil.run")
 STOP_ORDER = ("ecu", "plant", "gateway", "logger")
 #: SCHED_FIFO priorities with ``--rt``: gateway above the nodes (it is on every path), broker below.
 PRIORITIES = {"gateway": 85, "plant": 80, "ecu": 80, "broker": 70}
-_ROOT = str(Path(__file__).resolve().parents[2])
-
-
-@dataclass(frozen=True)
-class RunOptions:
-    """How ``hil run`` runs a scenario.
-
-    Attributes
-    ----------
-    scenario_file
-        The scenario TOML.
-    out_dir
-        Parent of the run folder (``runs``).
-    name
-        Run folder name (default: the scenario's name).
-    clock
-        ``"realtime"`` or ``"lockstep"``; ``None``: the scenario's ``[rig].clock``.
-    bus
-        ``"auto"``, ``"embedded"`` or ``"socketcan"``.
-    rt
-        Real-time scheduling for the nodes, the broker and the probe.
-    duration_s
-        Run length (s); ``None``: ``[rig].duration_s``, else path / speed + settle.
-    plots
-        Write the PNG plots and the report.
-    probe_s
-        Length of the host timing probe (s); 0 skips it.
-    cpus
-        ``{process: CPU}`` to pin (``plant``, ``ecu``, ``gateway``; none by default).
-    ready_timeout_s
-        How long a process may take to print its ``ready`` line (s).
-    failsafe_grace_s
-        How long the run goes on after a fail-safe latched, so the log shows the fail-safe behaviour (s).
-    crash_grace_s
-        How long the run goes on after a process died, so the peers' reaction is logged (s).
-    progress
-        Show a progress display on stderr.
-    """
-
-    scenario_file: Path
-    out_dir: Path = Path("runs")
-    name: str | None = None
-    clock: str | None = None
-    bus: str = "auto"
-    rt: bool = True
-    duration_s: float | None = None
-    plots: bool = True
-    probe_s: float = 1.0
-    cpus: dict = field(default_factory=dict)
-    ready_timeout_s: float = 60.0
-    failsafe_grace_s: float = 1.0
-    crash_grace_s: float = 0.5
-    progress: bool = True
+#: Signals that stop a run in order (a summary is still written).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+NODES = ("gateway", "plant", "ecu")
+BROKER = "bus broker"
 
 
 @dataclass
-class RunResult:
-    """What a run produced: the folder, the summary, the exit status and its one-line message."""
+class _Verdict:
+    """How the supervision ended (the typed state the supervisor updates)."""
 
-    run_dir: Path
-    summary: dict
-    exit_code: int
-    message: str
+    status: RunStatus = RunStatus.OK
+    message: str = ""
+    crashed: str | None = None
+    crash_t_s: float | None = None
+    returncode: int | None = None
 
-
-class Child:
-    """One rig process: started in its own session, stderr to a log file, stdout read for status lines."""
-
-    def __init__(self, name: str, argv: list[str], *, log_path: Path, env: dict) -> None:
-        self.name = name
-        self.argv = argv
-        self.log_path = log_path
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        self._log = open(log_path, "wb")
-        try:
-            self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=self._log,
-                                         env=env, start_new_session=True)
-        except OSError as exc:
-            self._log.close()
-            raise RigProcessError(f"cannot start {name}: {exc}") from exc
-        os.set_blocking(self.proc.stdout.fileno(), False)
-        self._buf = b""
-        self.lines: list[str] = []
-        self.ready_line: str | None = None
-        self.stop_requested = False
-        self.exit_t_s: float | None = None
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def poll_lines(self) -> None:
-        """Read what the child printed (never blocks)."""
-        try:
-            data = os.read(self.proc.stdout.fileno(), 65536)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            data = b""
-        if not data:
-            return
-        self._buf += data
-        *lines, self._buf = self._buf.split(b"\n")
-        for raw in lines:
-            line = raw.decode("utf-8", "replace").strip()
-            self.lines.append(line)
-            if self.ready_line is None and line.split(" ", 1)[0] == "ready":
-                self.ready_line = line
-
-    @property
-    def done(self) -> bool:
-        """Whether the child printed its ``done`` line (a node that ran all its steps)."""
-        return any(line.split(" ", 1)[0] == "done" for line in self.lines)
-
-    def ready_info(self) -> dict:
-        """``key=value`` words of the ready line."""
-        words = (self.ready_line or "").split()[1:]
-        return dict(w.split("=", 1) for w in words if "=" in w)
-
-    @property
-    def returncode(self) -> int | None:
-        return self.proc.poll()
-
-    def stderr_tail(self, n: int = 1) -> str:
-        """The last ``n`` non-empty lines of its stderr log."""
-        try:
-            text = self.log_path.read_text(encoding="utf-8", errors="replace")
-        except OSError:
-            return ""
-        lines = [ln for ln in text.splitlines() if ln.strip()]
-        return " | ".join(lines[-n:])
-
-    def stop(self, *, wait_first_s: float = 0.0, int_s: float = 5.0, term_s: float = 3.0) -> int:
-        """Wait ``wait_first_s`` for a voluntary exit, then SIGINT, SIGTERM, SIGKILL; returns the status."""
-        self.stop_requested = True
-        for sig, timeout in ((None, wait_first_s), (signal.SIGINT, int_s), (signal.SIGTERM, term_s),
-                             (signal.SIGKILL, 5.0)):
-            if self.proc.poll() is not None:
-                break
-            if sig is not None:
-                try:
-                    os.kill(self.proc.pid, sig)
-                except ProcessLookupError:
-                    break
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                if sig is not None:
-                    log.warning("hil run: %s did not stop on %s within %.0f s", self.name, sig.name, timeout)
-        self.poll_lines()
-        self.close()
-        return self.proc.wait()
-
-    def close(self) -> None:
-        if not self._log.closed:
-            self._log.close()
-        if self.proc.stdout and not self.proc.stdout.closed and self.proc.poll() is not None:
-            self.proc.stdout.close()
+    def crash(self, name: str, t_s: float, code: int | None) -> None:
+        if self.crashed is None:
+            self.status, self.crashed, self.crash_t_s, self.returncode = RunStatus.CRASHED, name, t_s, code
 
 
-def _child_env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = _ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    from hil.run.process import PARENT_PID_ENV
+class _StopSignals:
+    """SIGINT, SIGTERM, SIGHUP and SIGQUIT set a flag (the rig is then stopped in order) for the ``with`` block."""
 
-    env[PARENT_PID_ENV] = str(os.getpid())
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    return env
+    def __init__(self) -> None:
+        self.flag = False
+        self._old: dict = {}
 
+    def _on_signal(self, signum, frame) -> None:
+        if not self.flag:
+            log.warning("hil run: %s; stopping the rig", signal.Signals(signum).name)
+        self.flag = True
 
-def _hil(*args) -> list[str]:
-    return [sys.executable, "-m", "hil.cli.main", *[str(a) for a in args]]
+    def __enter__(self) -> "_StopSignals":
+        self._old = {s: signal.signal(s, self._on_signal) for s in STOP_SIGNALS}
+        return self
 
-
-def wait_ready(children: list[Child], timeout_s: float) -> None:
-    """Block until every child printed its ``ready`` line.
-
-    Raises
-    ------
-    RigProcessError
-        A child exited first, or did not come up within ``timeout_s`` (the message names it).
-    """
-    t_end = time.monotonic() + timeout_s
-    while True:
-        pending = [c for c in children if c.ready_line is None]
-        if not pending:
-            return
-        for c in pending:
-            c.poll_lines()
-            code = c.returncode
-            if c.ready_line is None and code is not None:
-                c.poll_lines()
-                if c.ready_line is None:
-                    why = c.stderr_tail() or "no message"
-                    raise RigProcessError(f"{c.name} exited with status {code} before it was ready: {why} "
-                                          f"(log: {c.log_path})")
-        if time.monotonic() > t_end:
-            names = ", ".join(c.name for c in pending)
-            raise RigProcessError(f"{names} did not come up within {timeout_s:g} s "
-                                  f"(no ready line; logs in {pending[0].log_path.parent})")
-        fds = [c.proc.stdout.fileno() for c in pending if c.proc.stdout and not c.proc.stdout.closed]
-        select.select(fds, [], [], 0.05)
+    def __exit__(self, *exc) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
 
 
-def _probe(options: RunOptions) -> tuple:
-    """The host timing probe under the nodes' scheduling; ``(report, realtime dict)``."""
-    from hil.rt.probe import probe_host
-    from hil.rt.setup import configure_realtime
-
-    rt = None
-    if options.rt:
-        rt = configure_realtime(priority=PRIORITIES["plant"], lock_memory=False, freeze_gc=False)
-    try:
-        report = probe_host(rate_hz=1000.0, duration_s=options.probe_s)
-    finally:
-        if rt is not None:
-            rt.restore()
-    return report, (rt.to_dict() if rt is not None else {})
+# --------------------------------------------------------------------------- 1. plan
 
 
 def _resolve_bus(kind: str) -> str:
     from hil.can.bus import DEFAULT_CHANNELS, default_bus_kind, socketcan_available
 
-    if kind not in ("auto", "embedded", "socketcan"):
-        raise ConfigError(f"--bus must be auto, embedded or socketcan, got {kind!r}")
     if kind == "auto":
         return default_bus_kind()
     if kind == "socketcan":
@@ -291,14 +115,200 @@ def _resolve_bus(kind: str) -> str:
     return kind
 
 
-def _prepare_run_dir(path: Path) -> None:
-    """Create the run folder; remove what an earlier run of the same name left there."""
-    path.mkdir(parents=True, exist_ok=True)
-    for sub in ("nodes", "logs"):
-        shutil.rmtree(path / sub, ignore_errors=True)
-    for pattern in ("run.mcap", "summary.json", "host_probe.json", "report.*", "*.png"):
-        for f in path.glob(pattern):
-            f.unlink()
+def _probe_host(options: RunOptions, plan, run_dir: Path) -> dict:
+    """The host timing probe under the nodes' scheduling, written to ``host_probe.json``; its real-time setup."""
+    from hil.rt.hostprobe import probe_metadata
+    from hil.rt.probe import probe_host
+    from hil.rt.setup import configure_realtime
+    from hil.run.process import write_stats
+
+    rt = configure_realtime(priority=PRIORITIES["plant"], lock_memory=False, freeze_gc=False) if options.rt else None
+    try:
+        report = probe_host(rate_hz=1000.0, duration_s=options.probe_s)
+    finally:
+        if rt is not None:
+            rt.restore()
+    write_stats(run_dir / "host_probe.json", probe_metadata(report))
+    timeout = min(plan.plant.command_timeout_s, plan.ecu.input_timeout_s)
+    if plan.clock == "realtime" and report.wake_latency.max_s > 0.5 * timeout:
+        log.warning("hil run: the host stalled for %.0f ms during its timing probe, more than half the fail-safe "
+                    "timeout (%.0f ms): a longer stall latches INPUT_TIMEOUT without a fault (docs/running.md)",
+                    report.wake_latency.max_s * 1e3, timeout * 1e3)
+    return rt.to_dict() if rt is not None else {}
+
+
+def plan_rig(options: RunOptions):
+    """Step 1: ``(plan, bus kind, run folder)``; the folder prepared (an earlier run's files removed).
+
+    Raises
+    ------
+    ConfigError
+        Invalid scenario, options or run name.
+    """
+    from hil.scenario import load_scenario, plan_run
+
+    plan = plan_run(load_scenario(options.scenario_file), clock=options.clock, duration_s=options.duration_s)
+    for w in plan.warnings:
+        log.warning("hil run: %s", w)
+    kind = _resolve_bus(options.bus)
+    name = options.name or check_run_name(plan.scenario.name, "the scenario's name (the default --name)")
+    return plan, kind, prepare_run_dir(Path(options.out_dir), name)
+
+
+# --------------------------------------------------------------------------- 2. start and 4. stop
+
+
+class Rig:
+    """The processes of one run: broker, logger, gateway, plant, ECU, and the orchestrator's :class:`Monitor`."""
+
+    def __init__(self, options: RunOptions, plan, kind: str, run_dir: Path, *, probe: bool) -> None:
+        self.options, self.plan, self.kind, self.run_dir, self.probe = options, plan, kind, run_dir, probe
+        self.children: dict[str, Child] = {}
+        self.server = None
+        self.monitor = None
+        self.bus_lost = False
+        self.specs: dict[str, str] = {}
+        self.env = child_env()
+        self.t_start: float | None = None
+
+    @property
+    def mcap(self) -> Path:
+        return self.run_dir / "run.mcap"
+
+    def _start_broker(self) -> None:
+        from hil.can.embedded import EmbeddedBusServer
+
+        self.server = EmbeddedBusServer().start()
+        print(f"hil run: {BROKER} pid {self.server.pid} at {self.server.address}", file=sys.stderr, flush=True)
+        self.specs = {"ecu": f"embedded:vcan0@{self.server.address}", "plant": f"embedded:vcan1@{self.server.address}"}
+        if self.options.rt:
+            try:
+                os.sched_setscheduler(self.server.pid, os.SCHED_FIFO, os.sched_param(PRIORITIES["broker"]))
+            except (OSError, AttributeError) as exc:
+                log.warning("hil run: broker stays SCHED_OTHER: %s", exc)
+        if "broker" in self.options.cpus:
+            try:
+                os.sched_setaffinity(self.server.pid, {int(self.options.cpus["broker"])})
+            except OSError as exc:
+                log.warning("hil run: broker not pinned: %s", exc)
+
+    def _spawn(self, name: str, argv: list) -> Child:
+        self.children[name] = Child(name, hil_argv(*argv), log_path=self.run_dir / "logs" / f"{name}.log",
+                                    env=self.env)
+        return self.children[name]
+
+    def _node_argv(self, node: str, run_id: int, timing_to: str) -> list:
+        o, scenario = self.options, self.options.scenario_file
+        argv = {"gateway": ["gateway", scenario, "--bus", self.specs["ecu"], "--bus-plant", self.specs["plant"]],
+                "plant": ["plant", scenario, "--bus", self.specs["plant"]],
+                "ecu": ["ecu", scenario, "--bus", self.specs["ecu"]]}[node]
+        argv += ["--clock", self.plan.clock, "--run-id", run_id, "--duration", repr(self.plan.duration_s),
+                 "--rt" if o.rt else "--no-rt", "--priority", PRIORITIES[node],
+                 "--stats-out", self.run_dir / "nodes" / f"{node}.json"]
+        if timing_to:
+            argv += ["--timing-to", timing_to]
+        if node in o.cpus:
+            argv += ["--cpu", o.cpus[node]]
+        return argv
+
+    def start(self, abort) -> bool:
+        """Step 2: every process up and START sent; False if ``abort()`` became true while starting.
+
+        Raises
+        ------
+        RigProcessError
+            A process did not come up (the run folder holds its log).
+        """
+        from hil.rt.hostprobe import HOST_PROBE_METADATA
+
+        if self.kind == "embedded":
+            self._start_broker()
+        else:
+            self.specs = {"ecu": "socketcan:vcan0", "plant": "socketcan:vcan1"}
+        logger = ["log", "--bus", f"ecu={self.specs['ecu']}", "--bus", f"plant={self.specs['plant']}",
+                  "--out", self.mcap, "--scenario", self.options.scenario_file]
+        if self.probe:
+            logger += ["--metadata", f"{HOST_PROBE_METADATA}={self.run_dir / 'host_probe.json'}"]
+        timeout = self.options.ready_timeout_s
+        if not wait_ready([self._spawn("logger", logger)], timeout, abort=abort):
+            return False
+        timing_to = self.children["logger"].ready_info().get("timing", "")
+        run_id = secrets.randbits(32)
+        for node in NODES:
+            self._spawn(node, self._node_argv(node, run_id, timing_to))
+            if node == "gateway" and not wait_ready([self.children[node]], timeout, abort=abort):
+                return False  # the gateway is on both segments before the nodes send their first heartbeat
+        if not wait_ready([self.children[n] for n in ("plant", "ecu")], timeout, abort=abort):
+            return False
+        for c in self.children.values():
+            print(f"hil run: {c.name} pid {c.pid} ready", file=sys.stderr, flush=True)
+        self._open_monitor(run_id)
+        return True
+
+    def _open_monitor(self, run_id: int) -> None:
+        from hil.can.bus import open_bus
+        from hil.can.codec import load_dbc
+        from hil.run.monitor import Monitor
+        from hil.run.process import ECU_PHASE
+
+        scenario_id = zlib.crc32(self.plan.scenario.name.encode()) & 0xFFFF
+        self.monitor = Monitor({seg: open_bus(spec) for seg, spec in self.specs.items()}, load_dbc(), run_id=run_id,
+                               scenario_id=scenario_id, n_steps=self.plan.n_steps)
+        if self.plan.clock == "realtime":
+            # START just after the ECU's slot: it reaches the plant before the plant's next slot and the
+            # ECU before its own next one, so the ECU's run step n is the plant's step n + ECU_PHASE.
+            _wait_phase(self.plan.dt_s, ECU_PHASE + 0.05)
+        self.t_start = time.monotonic()
+        self.monitor.t_start = self.t_start
+        self.monitor.send_control(RigCommand.START)
+
+    def _send_stop(self) -> None:
+        if self.monitor is None or self.bus_lost:
+            return
+        try:
+            for _ in range(2):
+                self.monitor.send_control(RigCommand.STOP)
+                self.monitor.poll(0.02)
+        except BusError as exc:  # the bus may be gone; the children are still stopped
+            self.bus_lost = True
+            log.warning("hil run: %s", exc)
+
+    def _drain_while(self, child: Child, seconds: float) -> None:
+        """Keep reading the buses for up to ``seconds`` while ``child`` is running (it may be finishing)."""
+        t_end = time.monotonic() + seconds
+        while child.returncode is None and time.monotonic() < t_end:
+            if self.monitor is None or self.bus_lost:
+                time.sleep(0.02)
+                continue
+            try:
+                self.monitor.poll(0.02)
+            except BusError:
+                self.bus_lost = True
+
+    def stop(self) -> dict[str, int]:
+        """Step 4: STOP, then the children in :data:`STOP_ORDER`, then the broker; the exit statuses."""
+        info = {}
+        t_stop = time.monotonic()
+        drain_s = self.plan.gateway.max_delay_s + 0.05  # the gateway's held frames reach the far segment
+        self._send_stop()
+        for name in STOP_ORDER:
+            c = self.children.get(name)
+            if c is None:
+                continue
+            if name in ("ecu", "plant"):
+                self._drain_while(c, 2.0)  # real-time nodes end on STOP by themselves
+            elif name == "gateway":
+                self._drain_while(c, max(0.0, t_stop + drain_s - time.monotonic()))
+            if name == "logger":
+                info[name] = c.stop(int_s=self.options.logger_max_s, while_busy_s=self.options.logger_idle_s,
+                                    watch=self.mcap)
+            else:
+                info[name] = c.stop(int_s=5.0)
+        if self.monitor is not None:
+            self.monitor.close()
+        if self.server is not None:
+            self.server.stop()
+        return info
 
 
 def _wait_phase(period_s: float, phase: float) -> None:
@@ -312,91 +322,139 @@ def _wait_phase(period_s: float, phase: float) -> None:
         pass
 
 
-class _Monitor:
-    """Reads the plant segment for progress and fail-safes; drains the ECU segment; sends RIG_CONTROL."""
+# --------------------------------------------------------------------------- 3. supervise
 
-    def __init__(self, buses: dict, db, *, run_id: int, scenario_id: int, n_steps: int) -> None:
-        from hil.can.codec import E2EEncoder
 
-        self.buses = buses
-        self.db = db
-        self.encoders = {seg: E2EEncoder(db, clip=True) for seg in buses}
-        self.run_id, self.scenario_id, self.n_steps = run_id, scenario_id, n_steps
-        self.ids = {db.get_message_by_name(n).frame_id: db.get_message_by_name(n)
-                    for n in ("PATH_PROGRESS", "PLANT_STATUS", "ECU_STATUS", "GATEWAY_STATUS")}
-        self.step = -1
-        self._step16 = None
-        self.path_done_step: int | None = None
-        self.state: dict[str, int] = {}
-        self.failsafe: dict[str, tuple[str, float]] = {}  # node -> (reason, t since START)
-        self.t_start: float | None = None
-        self.command = RigCommand.IDLE
-        self._next_control = 0.0
+def _crash_grace_s(options: RunOptions, plan) -> float:
+    """After a death, long enough for the plant's fail-safe to latch and be logged.
 
-    def send_control(self, command: RigCommand, *, order=("plant", "ecu")) -> None:
-        from hil.errors import BusError
+    The last command still crossing the gateway (its longest fwd delay), then the plant's command timeout,
+    then a margin for the heartbeat to reach the log.
+    """
+    return max(options.crash_grace_s, plan.gateway.fwd.bounds_s[1] + plan.plant.command_timeout_s + 0.25)
 
-        self.command = command
-        for seg in order:
-            frame = self.encoders[seg].encode("RIG_CONTROL", {"COMMAND": int(command), "SCENARIO_ID": self.scenario_id,
-                                                              "RUN_ID": self.run_id})
-            try:
-                self.buses[seg].send(frame)
-            except Exception as exc:  # noqa: BLE001 - the broker gone is reported by the caller
-                raise BusError(f"hil run: cannot send RIG_CONTROL on the {seg} segment: {exc}") from exc
-        self._next_control = time.monotonic() + 0.1
 
-    def poll(self, timeout_s: float) -> None:
-        """Take the frames waiting (up to ``timeout_s`` for the first), repeat RIG_CONTROL when due."""
-        from hil.can.codec import decode_payload
+def _watch_processes(rig: Rig, verdict: _Verdict, t: float) -> bool:
+    """Record exits since the last look; True if one of them is a death (a node that did not finish, the broker)."""
+    died = False
+    for c in rig.children.values():
+        c.poll_lines()
+        code = c.returncode
+        if code is None or c.exit_t_s is not None:
+            continue
+        c.exit_t_s = t
+        c.poll_lines()
+        if not (code == 0 and c.name in NODES and c.done):
+            died = True
+            if rig.server is not None and not rig.server.running:
+                verdict.crash(BROKER, t, None)  # the root cause: the processes lost their bus
+            verdict.crash(c.name, t, code)
+    if rig.server is not None and not rig.server.running:
+        verdict.crash(BROKER, t, None)
+        died = True
+    return died
 
-        plant, ecu = self.buses["plant"], self.buses["ecu"]
-        msg = plant.recv(timeout_s)
-        for _ in range(20000):
-            if msg is None:
-                break
-            m = self.ids.get(msg.arbitration_id)
-            if m is not None and len(msg.data) == m.length:
-                try:
-                    self._handle(m.name, decode_payload(m, bytes(msg.data)))
-                except Exception:  # noqa: BLE001 - a bad frame is counted by the nodes, not here
-                    pass
-            msg = plant.recv(0)
-        for _ in range(20000):
-            if ecu.recv(0) is None:
-                break
-        if self.command != RigCommand.IDLE and time.monotonic() >= self._next_control:
-            self.send_control(self.command)
 
-    def _handle(self, name: str, v: dict) -> None:
+def _poll_monitor(rig: Rig, verdict: _Verdict, t: float) -> bool:
+    """Read the buses; True if the bus is lost (the run then ends at once)."""
+    try:
+        rig.monitor.poll(0.01)
+        return False
+    except BusError as exc:
+        rig.bus_lost = True
+        broker_dead = rig.server is not None and not rig.server.running
+        verdict.crash(BROKER if broker_dead else "bus", t, None)
+        if not broker_dead and verdict.crashed == "bus":
+            verdict.message = str(exc)
+        return True
+
+
+def supervise(rig: Rig, options: RunOptions, stop: _StopSignals) -> _Verdict:
+    """Step 3: run until done, a fail-safe (plus grace), a death (plus grace), the bus lost, or a stop signal."""
+    from hil.run.progress import Progress
+
+    plan, monitor, verdict = rig.plan, rig.monitor, _Verdict()
+    progress = Progress(f"hil run {plan.scenario.name} ({plan.clock}, {rig.kind})") if options.progress else None
+    finishers = NODES if plan.clock == "lockstep" else ("plant",)
+    limit_s = plan.duration_s * (1.0 if plan.clock == "realtime" else 50.0) + plan.startup_s + 30.0
+    end_at, last_shown = None, 0.0
+    while True:
         now = time.monotonic()
-        if name == "PATH_PROGRESS":
-            s16 = int(v["STEP"])
-            if self._step16 is None:
-                self.step = s16
-            else:
-                self.step += (s16 - self._step16) % 65536
-            self._step16 = s16
-            if int(v["PATH_DONE"]) and self.path_done_step is None:
-                self.path_done_step = self.step
-            return
-        node = {"PLANT_STATUS": "plant", "ECU_STATUS": "ecu", "GATEWAY_STATUS": "gateway"}[name]
-        state = int(v["NODE_STATE"])
-        self.state[node] = state
-        if state == NodeState.FAILSAFE and node not in self.failsafe:
-            t = now - self.t_start if self.t_start is not None else 0.0
-            self.failsafe[node] = (FailsafeReason(int(v["FAILSAFE_REASON"])).name, t)
+        t = now - rig.t_start
+        if _poll_monitor(rig, verdict, t):
+            break
+        if _watch_processes(rig, verdict, t) and end_at is None:
+            end_at = now + _crash_grace_s(options, plan)
+        if stop.flag:
+            verdict.status, verdict.message = RunStatus.INTERRUPTED, f"interrupted at t={t:.1f} s"
+            break
+        if verdict.crashed is None and all(rig.children[n].done for n in finishers):
+            break  # the nodes stop by themselves after the run's steps and say "done"
+        if monitor.failsafe and end_at is None:
+            end_at = now + options.failsafe_grace_s
+        if end_at is not None and now >= end_at:
+            break
+        if t > limit_s or (monitor.step < 0 and t > plan.startup_s + 10.0 and verdict.crashed is None):
+            verdict.status = RunStatus.STALLED
+            verdict.message = f"the plant made no progress (step {monitor.step} of {plan.n_steps} after {t:.1f} s)"
+            break
+        if progress is not None and now - last_shown >= 0.25:
+            progress(max(0, monitor.step) / max(1, plan.n_steps))
+            last_shown = now
+    if progress is not None and verdict.status == RunStatus.OK:
+        progress(min(1.0, max(0, monitor.step + 1) / max(1, plan.n_steps)))
+    _compose_message(rig, verdict)
+    return verdict
 
-    def close(self) -> None:
-        for bus in self.buses.values():
-            try:
-                bus.shutdown()
-            except Exception:  # noqa: BLE001 - closing is best effort
-                pass
+
+def _compose_message(rig: Rig, verdict: _Verdict) -> None:
+    """The run's one line: the death (and its last log line), the fail-safes, an interrupt or a stall."""
+    fs = rig.monitor.failsafe_text() if rig.monitor is not None else ""
+    if verdict.crashed == BROKER:
+        verdict.message = f"the {BROKER} exited at t={verdict.crash_t_s:.1f} s" + (f"; {fs}" if fs else "")
+    elif verdict.crashed == "bus":
+        verdict.message = f"{verdict.message} at t={verdict.crash_t_s:.1f} s" + (f"; {fs}" if fs else "")
+    elif verdict.crashed is not None:
+        c = rig.children[verdict.crashed]
+        why = c.stderr_tail()
+        code = verdict.returncode
+        verdict.message = (f"{c.name} exited with status {code} at t={verdict.crash_t_s:.1f} s"
+                           + (f" ({why})" if why and code is not None and code > 0 else "") + (f"; {fs}" if fs else ""))
+    elif verdict.status == RunStatus.OK and fs:
+        verdict.message = f"run ended by a fail-safe: {fs}"
+    elif verdict.status != RunStatus.OK and fs:
+        verdict.message += f"; {fs}"
 
 
-def run_scenario(options: RunOptions) -> RunResult:
+# --------------------------------------------------------------------------- the run
+
+
+def _outcome(rig: Rig, verdict: _Verdict, stop_info: dict, probe_realtime: dict) -> RunOutcome:
+    """The :class:`RunOutcome`: the logger killed turns an ``ok`` run into ``log_incomplete``."""
+    procs = {n: ProcessRecord(pid=c.pid, returncode=c.proc.returncode if c.exit_t_s is not None else None,
+                              exited_by_itself_at_s=c.exit_t_s, final_returncode=stop_info.get(n),
+                              killed=c.killed) for n, c in rig.children.items()}
+    logger = rig.children.get("logger")
+    log_complete = logger is not None and not logger.killed and (logger.returncode or 0) >= 0
+    status, message = verdict.status, verdict.message
+    if logger is not None and not log_complete:
+        why = (f"the logger did not finish its file within {rig.options.logger_max_s:g} s "
+               f"({rig.options.logger_idle_s:g} s without progress) and was killed: the end of run.mcap is missing")
+        message = f"{message}; {why}" if message else why
+        if status == RunStatus.OK:
+            status = RunStatus.LOG_INCOMPLETE
+    wall = time.monotonic() - rig.t_start if rig.t_start is not None else 0.0
+    plan = rig.plan
+    return RunOutcome(run_dir=rig.run_dir, status=status, message=message, scenario_file=str(rig.options.scenario_file),
+                      clock=plan.clock, bus=rig.kind, duration_s=plan.duration_s, n_steps=plan.n_steps, wall_s=wall,
+                      processes=procs, failsafe_seen=dict(rig.monitor.failsafe) if rig.monitor else {},
+                      crashed=verdict.crashed, log_complete=log_complete, probe_realtime=probe_realtime, plan=plan)
+
+
+def run_scenario(options: RunOptions) -> RunOutcome:
     """Run one scenario on the rig (see the module docstring); never leaves a child process behind.
+
+    Returns the :class:`RunOutcome`, also written as ``outcome.json`` in the run folder.
 
     Raises
     ------
@@ -405,229 +463,18 @@ def run_scenario(options: RunOptions) -> RunResult:
     RigProcessError
         A process did not come up (the run folder then holds its log).
     """
-    from hil.run.process import write_stats
-    from hil.scenario import load_scenario, plan_run
-
-    plan = plan_run(load_scenario(options.scenario_file), clock=options.clock, duration_s=options.duration_s)
-    scenario, clock, duration, n_steps = plan.scenario, plan.clock, plan.duration_s, plan.n_steps
-    for w in plan.warnings:
-        log.warning("hil run: %s", w)
-    path = plan.path
-    kind = _resolve_bus(options.bus)
-    for node, cpu in options.cpus.items():
-        if node not in ("plant", "ecu", "gateway", "broker") or not 0 <= int(cpu) < (os.cpu_count() or 1):
-            raise ConfigError(f"cannot pin {node} to CPU {cpu}")
-    run_dir = Path(options.out_dir) / (options.name or scenario.name)
-    _prepare_run_dir(run_dir)
-    mcap = run_dir / "run.mcap"
-
-    probe, probe_rt = (None, {})
-    if options.probe_s > 0:
-        probe, probe_rt = _probe(options)
-        from hil.rt.hostprobe import probe_metadata
-
-        write_stats(run_dir / "host_probe.json", probe_metadata(probe))
-        timeout = min(plan.plant.command_timeout_s, plan.ecu.input_timeout_s)
-        if clock == "realtime" and probe.wake_latency.max_s > 0.5 * timeout:
-            log.warning("hil run: the host stalled for %.0f ms during its timing probe, more than half the fail-safe "
-                        "timeout (%.0f ms): a longer stall latches INPUT_TIMEOUT without a fault (docs/running.md)",
-                        probe.wake_latency.max_s * 1e3, timeout * 1e3)
-
-    interrupted = {"flag": False}
-
-    def on_signal(signum, frame) -> None:
-        if not interrupted["flag"]:
-            log.warning("hil run: interrupted; stopping the rig")
-        interrupted["flag"] = True
-
-    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    children: dict[str, Child] = {}
-    server = None
-    monitor = None
-    env = _child_env()
-    outcome = {"status": "ok", "message": "", "crashed": None}
-    t_start = None
-    try:
-        if kind == "embedded":
-            from hil.can.embedded import EmbeddedBusServer
-
-            server = EmbeddedBusServer().start()
-            print(f"hil run: bus broker pid {server.pid} at {server.address}", file=sys.stderr, flush=True)
-            specs = {"ecu": f"embedded:vcan0@{server.address}", "plant": f"embedded:vcan1@{server.address}"}
-            if options.rt:
-                try:
-                    os.sched_setscheduler(server.pid, os.SCHED_FIFO, os.sched_param(PRIORITIES["broker"]))
-                except (OSError, AttributeError) as exc:
-                    log.warning("hil run: broker stays SCHED_OTHER: %s", exc)
-            if "broker" in options.cpus:
-                try:
-                    os.sched_setaffinity(server.pid, {int(options.cpus["broker"])})
-                except OSError as exc:
-                    log.warning("hil run: broker not pinned: %s", exc)
-        else:
-            specs = {"ecu": "socketcan:vcan0", "plant": "socketcan:vcan1"}
-        logger_argv = _hil("log", "--bus", f"ecu={specs['ecu']}", "--bus", f"plant={specs['plant']}",
-                           "--out", mcap, "--scenario", options.scenario_file)
-        if probe is not None:
-            from hil.rt.hostprobe import HOST_PROBE_METADATA
-
-            logger_argv += ["--metadata", f"{HOST_PROBE_METADATA}={run_dir / 'host_probe.json'}"]
-        children["logger"] = Child("logger", logger_argv, log_path=run_dir / "logs" / "logger.log", env=env)
-        wait_ready([children["logger"]], options.ready_timeout_s)
-        timing_to = children["logger"].ready_info().get("timing", "")
-        run_id = secrets.randbits(32)
-        common = ["--clock", clock, "--run-id", run_id, "--duration", repr(duration), "--rt" if options.rt else "--no-rt"]
-        if timing_to:
-            common += ["--timing-to", timing_to]
-        for node, argv in (
-            ("gateway", ["gateway", options.scenario_file, "--bus", specs["ecu"], "--bus-plant", specs["plant"]]),
-            ("plant", ["plant", options.scenario_file, "--bus", specs["plant"]]),
-            ("ecu", ["ecu", options.scenario_file, "--bus", specs["ecu"]]),
-        ):
-            extra = ["--priority", PRIORITIES[node], "--stats-out", run_dir / "nodes" / f"{node}.json"]
-            if node in options.cpus:
-                extra += ["--cpu", options.cpus[node]]
-            children[node] = Child(node, _hil(*argv, *common, *extra), log_path=run_dir / "logs" / f"{node}.log",
-                                   env=env)
-            if node == "gateway":  # on both segments before the nodes send their first heartbeat
-                wait_ready([children[node]], options.ready_timeout_s)
-        wait_ready([children[n] for n in ("plant", "ecu")], options.ready_timeout_s)
-        for c in children.values():
-            print(f"hil run: {c.name} pid {c.pid} ready", file=sys.stderr, flush=True)
-
-        from hil.can.bus import open_bus
-        from hil.can.codec import load_dbc
-
-        monitor = _Monitor({seg: open_bus(spec) for seg, spec in specs.items()}, load_dbc(), run_id=run_id,
-                           scenario_id=zlib.crc32(scenario.name.encode()) & 0xFFFF, n_steps=n_steps)
-        if clock == "realtime":
-            from hil.run.process import ECU_PHASE
-
-            # Send START just after the ECU's slot: it reaches the plant before the plant's next slot and
-            # the ECU before its own next one, so the ECU's run step n is the plant's step n + ECU_PHASE.
-            _wait_phase(scenario.dt_s, ECU_PHASE + 0.05)
-        t_start = time.monotonic()
-        monitor.t_start = t_start
-        monitor.send_control(RigCommand.START)
-        # After a death, wait long enough for the plant's fail-safe to latch and be logged: the last
-        # command still crossing the gateway, then the command timeout.
-        grace = max(options.crash_grace_s, plan.gateway.fwd.bounds_s[1] + plan.plant.command_timeout_s + 0.25)
-        options = replace(options, crash_grace_s=grace)
-        _supervise(monitor, children, options, clock=clock, n_steps=n_steps, dt_s=scenario.dt_s,
-                   startup_s=plan.startup_s,
-                   interrupted=interrupted, outcome=outcome, label=f"{scenario.name} ({clock}, {kind})")
-    finally:
-        drain_s = plan.gateway.max_delay_s + 0.05
-        stop_info = _shutdown(monitor, children, server, drain_s=drain_s)
-        for s, h in old_handlers.items():
-            signal.signal(s, h)
-    from hil.logs.summary import build_summary
-
-    elapsed = time.monotonic() - t_start if t_start is not None else 0.0
-    summary = build_summary(
-        run_dir, plan=plan, bus=kind, probe=probe, probe_realtime=probe_rt, wall_s=elapsed,
-        processes={n: {"pid": c.pid, "returncode": c.proc.returncode, "exited_by_itself_at_s": c.exit_t_s}
-                   for n, c in children.items()},
-        outcome=outcome, monitor_failsafe=monitor.failsafe if monitor else {}, stop_info=stop_info,
-    )
-    if options.plots:
-        from hil.logs.run_report import write_run_report
-
-        write_run_report(run_dir, summary, scenario=scenario, path=path)
-    code = {"ok": 0, "interrupted": 130}.get(outcome["status"], 1)
-    return RunResult(run_dir=run_dir, summary=summary, exit_code=code, message=outcome["message"])
-
-
-def _supervise(monitor: _Monitor, children: dict, options: RunOptions, *, clock: str, n_steps: int, dt_s: float,
-               startup_s: float, interrupted: dict, outcome: dict, label: str) -> None:
-    """Run until done, a fail-safe (plus grace), a dead process (plus grace), or an interrupt."""
-    from hil.run.progress import Progress
-
-    progress = Progress(f"hil run {label}") if options.progress else None
-    nodes = ("gateway", "plant", "ecu")
-    limit_s = (n_steps * dt_s * (1.0 if clock == "realtime" else 50.0)) + startup_s + 30.0
-    end_at = None
-    last_shown = 0.0
-    while True:
-        now = time.monotonic()
-        t = now - monitor.t_start
-        monitor.poll(0.01)
-        for c in children.values():
-            c.poll_lines()
-            code = c.returncode
-            if code is None or c.exit_t_s is not None:
-                continue
-            c.exit_t_s = t
-            c.poll_lines()
-            finished = code == 0 and c.name in nodes and c.done
-            if not finished and outcome["crashed"] is None:
-                outcome["crashed"] = c.name
-                outcome["status"] = "crashed"
-                outcome["crash_t_s"] = t
-                outcome["returncode"] = code
-                end_at = now + options.crash_grace_s
-        if interrupted["flag"]:
-            outcome.update(status="interrupted", message=f"interrupted at t={t:.1f} s")
-            break
-        # the nodes stop by themselves after the run's steps and say "done" (lockstep: the gateway too)
-        if outcome["crashed"] is None and all(children[n].done for n in (nodes if clock == "lockstep" else ("plant",))):
-            break
-        if monitor.failsafe and end_at is None:
-            end_at = now + options.failsafe_grace_s
-        if end_at is not None and now >= end_at:
-            break
-        if t > limit_s or (monitor.step < 0 and t > startup_s + 10.0 and outcome["crashed"] is None):
-            outcome.update(status="stalled", message=f"the plant made no progress (step {monitor.step} of {n_steps} "
-                                                     f"after {t:.1f} s)")
-            break
-        if progress is not None and now - last_shown >= 0.25:
-            progress(max(0, monitor.step) / max(1, n_steps))
-            last_shown = now
-    if progress is not None and outcome["status"] == "ok":
-        progress(min(1.0, max(0, monitor.step + 1) / max(1, n_steps)))
-    fs = "; ".join(f"{n} entered fail-safe {r} at t={ft:.1f} s" for n, (r, ft) in monitor.failsafe.items())
-    if outcome["crashed"] is not None:
-        c = children[outcome["crashed"]]
-        why = c.stderr_tail()
-        outcome["message"] = (f"{c.name} exited with status {outcome['returncode']} at t={outcome['crash_t_s']:.1f} s"
-                              + (f" ({why})" if why and outcome["returncode"] > 0 else "") + (f"; {fs}" if fs else ""))
-    elif outcome["status"] == "ok" and fs:
-        outcome["message"] = f"run ended by a fail-safe: {fs}"
-    elif outcome["status"] != "ok" and fs:
-        outcome["message"] += f"; {fs}"
-    outcome["failsafe"] = fs
-
-
-def _shutdown(monitor: _Monitor | None, children: dict, server, *, drain_s: float = 0.0) -> dict:
-    """STOP on both segments, then the children in :data:`STOP_ORDER`, then the broker; returns exit statuses.
-
-    The gateway is stopped no earlier than ``drain_s`` (its longest delay plus a margin) after STOP, so the
-    frames it still holds reach the far segment (and the log) first.
-    """
-    info = {}
-    t_stop = time.monotonic()
-    if monitor is not None:
+    plan, kind, run_dir = plan_rig(options)
+    probe_rt = _probe_host(options, plan, run_dir) if options.probe_s > 0 else {}
+    rig = Rig(options, plan, kind, run_dir, probe=options.probe_s > 0)
+    with _StopSignals() as stop:
+        verdict = _Verdict()
         try:
-            for _ in range(2):
-                monitor.send_control(RigCommand.STOP)
-                monitor.poll(0.02)
-        except Exception as exc:  # noqa: BLE001 - the bus may be gone; the children are still stopped
-            log.warning("hil run: %s", exc)
-    for name in STOP_ORDER:
-        c = children.get(name)
-        if c is None:
-            continue
-        voluntary = 2.0 if name in ("ecu", "plant") else 0.0  # real-time nodes end on STOP by themselves
-        if name == "gateway":
-            voluntary = max(0.0, t_stop + drain_s - time.monotonic())
-        if monitor is not None:
-            t_end = time.monotonic() + voluntary
-            while c.returncode is None and time.monotonic() < t_end:
-                monitor.poll(0.02)  # keep draining our buses while the nodes finish
-            voluntary = 0.0
-        info[name] = c.stop(wait_first_s=voluntary, int_s=10.0 if name == "logger" else 5.0)
-    if monitor is not None:
-        monitor.close()
-    if server is not None:
-        server.stop()
-    return info
+            if rig.start(abort=lambda: stop.flag):
+                verdict = supervise(rig, options, stop)
+            else:
+                verdict = _Verdict(status=RunStatus.INTERRUPTED, message="interrupted while starting")
+        finally:
+            stop_info = rig.stop()
+    outcome = _outcome(rig, verdict, stop_info, probe_rt)
+    outcome.write()
+    return outcome

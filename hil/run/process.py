@@ -83,6 +83,7 @@ from hil.errors import ConfigError
 from hil.rt.clock import RECOMMENDED_SPIN_S, MonotonicClock, seconds_to_ns
 from hil.rt.loop import PeriodicLoop
 from hil.rt.setup import configure_realtime
+from hil.run.children import PARENT_PID_ENV
 from hil.run.bus_io import batch_sender as _batch_sender, receiver as _receiver
 from hil.run.process_lockstep import Stopped, run_gateway_lockstep, run_node_lockstep
 
@@ -107,8 +108,6 @@ log = logging.getLogger("hil.rig")
 
 #: Phase of the ECU's loop behind the plant's, in periods (see the module docstring).
 ECU_PHASE = 0.5
-#: Environment variable with the orchestrator's pid (children die with it).
-PARENT_PID_ENV = "HIL_PARENT_PID"
 #: Most frames one drain takes from a bus in one cycle (a flood cannot starve the step).
 MAX_DRAIN = 2000
 #: Cycles between two timing datagrams (100 ms at 1 kHz).
