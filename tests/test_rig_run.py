@@ -32,8 +32,8 @@ from hil.logs.analysis import unwrap_step
 from hil.rig import EcuNode, Gateway, LockstepGateway, PlantNode
 from hil.rig.lockstep import dbc_quantizer, quantization_bound_m
 from hil.run.process_lockstep import run_gateway_lockstep, run_node_lockstep
-from hil.run.process import ECU_PHASE, RealtimeOptions, aligned_start_s, \
-    run_node_realtime
+from hil.run.hygiene import ECU_PHASE, RealtimeOptions, aligned_start_s
+from hil.run.process import run_node_realtime
 from hil.scenario import GatewayConfig, load_scenario, plan_run, run_steps
 from hil.sim.closed_loop import simulate
 from hil.sim.scenario_run import run_spec

@@ -541,7 +541,7 @@ def test_canplayer_replay_of_exported_segments_drives_a_plant_and_an_ecu_to_the_
     # Deterministic nodes fed the same frames answer with the same frames: every TRACKING_STATE the
     # replayed plant sends and every STEERING_CMD of the replayed ECU decode to exactly the
     # recorded rows (values, counters and CRCs), captured by a second candump.
-    from hil.run.process import run_node_lockstep
+    from hil.run.process_lockstep import run_node_lockstep
 
     assert lockstep_run["code"] == 0
     sc = load_scenario(scenarios["lockstep"])

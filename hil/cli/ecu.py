@@ -15,10 +15,8 @@ from __future__ import annotations
 
 import argparse
 
-from hil.cli.plant import add_node_arguments, run_node
-
-#: Default phase [periods]; equal to hil.run.process.ECU_PHASE (not imported: keeps ``hil --help`` fast).
-ECU_PHASE = 0.5
+from hil.cli.node_args import add_node_arguments, node_options
+from hil.run.hygiene import ECU_PHASE
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,4 +27,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    return run_node(args, "ecu")
+    from hil.run.node_process import run_node_process
+
+    return run_node_process(node_options(args), "ecu")

@@ -15,9 +15,8 @@ after the run's steps) and writes the delays it applied (``--stats-out``).
 from __future__ import annotations
 
 import argparse
-import os
 
-from hil.cli.plant import DEFAULT_BUS, add_node_arguments, load, realtime_options
+from hil.cli.node_args import DEFAULT_BUS, add_node_arguments, node_options
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -30,45 +29,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.can.bus import open_bus
-    from hil.run import process, process_lockstep
-    from hil.rig.gateway import Gateway
-    from hil.rig.lockstep import LockstepGateway
+    from hil.run.node_process import run_gateway_process
 
-    process.die_with_parent()
-    stop = process.install_stop_handlers()
-    plan = load(args)
-    clock, n_steps = plan.clock, plan.n_steps
-    options = realtime_options(args)
-    lockstep = clock == "lockstep"
-    gateway = Gateway(plan.gateway, step_s=plan.dt_s if lockstep else None)
-    ecu_bus = open_bus(args.bus)
-    result = {"node": "gateway", "exit_reason": "error"}
-    try:
-        plant_bus = open_bus(args.bus_plant)
-    except BaseException:
-        ecu_bus.shutdown()
-        raise
-    try:
-        def ready() -> None:
-            process.announce_ready(node="gateway", pid=os.getpid(), clock=clock, bus=args.bus,
-                                   bus_plant=args.bus_plant)
-
-        if lockstep:
-            result = process_lockstep.run_gateway_lockstep(LockstepGateway(gateway), ecu_bus, plant_bus, n_steps=n_steps,
-                                                  stall_timeout_s=plan.rig.stall_timeout_s, stop=stop,
-                                                  on_ready=ready)
-            if result.get("exit_reason") == "done":
-                process.announce_done(node="gateway", steps=result.get("steps"))
-        else:
-            result = process.run_gateway_realtime(gateway, ecu_bus, plant_bus, options=options, stop=stop,
-                                                  tick_s=plan.dt_s, timing_to=args.timing_to, on_ready=ready)
-    except BaseException as exc:
-        result.update(error=str(exc) or type(exc).__name__, gateway=gateway.stats.summary(),
-                      frames_lost=gateway.stats.frames_lost)
-        raise
-    finally:
-        process.write_stats(args.stats_out, result)
-        ecu_bus.shutdown()
-        plant_bus.shutdown()
-    return 0
+    return run_gateway_process(node_options(args))

@@ -14,13 +14,8 @@ to put your own ECU on the other segment (docs/running.md).
 from __future__ import annotations
 
 import argparse
-import os
-from pathlib import Path
 
-from hil.errors import ConfigError
-
-#: Default bus of each shell (the rig's topology: ECU on vcan0, plant on vcan1).
-DEFAULT_BUS = {"plant": "auto:vcan1", "ecu": "auto:vcan0", "gateway": "auto:vcan0"}
+from hil.cli.node_args import add_node_arguments, node_options
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -30,94 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def add_node_arguments(p: argparse.ArgumentParser, node: str, *, phase: float, priority: int) -> None:
-    """The options every node shell takes (``hil plant``, ``hil ecu``, ``hil gateway``)."""
-    from hil.rt.clock import RECOMMENDED_SPIN_S
-
-    p.add_argument("scenario", type=Path, help="scenario TOML file")
-    seg = "the ECU segment" if node in ("ecu", "gateway") else "the plant segment"
-    p.add_argument("--bus", default=DEFAULT_BUS[node], metavar="SPEC",
-                   help=f"{seg}: socketcan:vcan0, embedded:vcan0[@HOST:PORT], virtual:NAME, auto:vcan0 "
-                        f"(default {DEFAULT_BUS[node]})")
-    p.add_argument("--clock", choices=("realtime", "lockstep"), default=None,
-                   help="real time on the host clock, or lockstep in simulated time (default: [rig].clock)")
-    p.add_argument("--rt", action=argparse.BooleanOptionalAction, default=True,
-                   help="SCHED_FIFO, mlockall, frozen GC, PM QoS where permitted (a warning where not; default on)")
-    p.add_argument("--cpu", type=int, default=None, metavar="N", help="pin the loop to CPU N")
-    p.add_argument("--priority", type=int, default=priority, metavar="P",
-                   help=f"SCHED_FIFO priority with --rt (default {priority})")
-    p.add_argument("--spin-s", type=float, default=None, metavar="S",
-                   help=f"busy-wait before each deadline (default {RECOMMENDED_SPIN_S:g} s with --rt, else 0)")
-    p.add_argument("--phase", type=float, default=phase, metavar="F",
-                   help=f"offset of the loop on the host's period grid, in periods (default {phase:g})")
-    p.add_argument("--timing-to", default=None, metavar="ADDR",
-                   help="send loop timing to the logger at ADDR (hil log's ready line; default $HIL_TIMING_ADDRESS)")
-    p.add_argument("--run-id", type=int, default=None, metavar="N",
-                   help="obey RIG_CONTROL of this RUN_ID only (default: any)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="run length: the node stops after ceil(S/dt) run steps (default [rig].duration_s, else "
-                        "path length / speed + settle_s, as the simulator)")
-    p.add_argument("--stats-out", type=Path, default=None, metavar="FILE",
-                   help="write the exit statistics (counters, loop timing, applied delays) as JSON")
-
-
-def realtime_options(args: argparse.Namespace):
-    """:class:`hil.run.process.RealtimeOptions` from the parsed options."""
-    from hil.run.process import RealtimeOptions
-    from hil.rt.clock import RECOMMENDED_SPIN_S
-
-    spin = args.spin_s if args.spin_s is not None else (RECOMMENDED_SPIN_S if args.rt else 0.0)
-    if args.cpu is not None and not 0 <= args.cpu < (os.cpu_count() or 1):
-        raise ConfigError(f"--cpu {args.cpu}: this machine has CPUs 0..{(os.cpu_count() or 1) - 1}")
-    return RealtimeOptions(enabled=bool(args.rt), priority=args.priority, cpu=args.cpu, spin_s=spin,
-                           phase=args.phase)
-
-
-def load(args: argparse.Namespace):
-    """The :class:`hil.scenario.RunPlan` of the scenario file and the options (clock, duration)."""
-    from hil.scenario import load_scenario, plan_run
-
-    return plan_run(load_scenario(args.scenario), clock=args.clock, duration_s=args.duration)
-
-
-def run_node(args: argparse.Namespace, name: str) -> int:
-    """The body of ``hil plant`` and ``hil ecu``: build the node, open its bus, drive it."""
-    from hil.can.bus import open_bus
-    from hil.run import process, process_lockstep
-
-    process.die_with_parent()
-    stop = process.install_stop_handlers()
-    plan = load(args)
-    clock, n_steps = plan.clock, plan.n_steps
-    options = realtime_options(args)
-    if name == "plant":
-        from hil.rig.plant import PlantNode
-
-        node = PlantNode.from_plan(plan, run_id=args.run_id)
-    else:
-        from hil.rig.ecu import EcuNode
-
-        node = EcuNode.from_plan(plan, run_id=args.run_id)
-    bus = open_bus(args.bus)
-    result = {"node": name, "exit_reason": "error"}
-    try:
-        ready = lambda: process.announce_ready(node=name, pid=os.getpid(), clock=clock, bus=args.bus)  # noqa: E731
-        if clock == "lockstep":
-            result = process_lockstep.run_node_lockstep(node, bus, name=name, n_steps=n_steps,
-                                               stall_timeout_s=plan.rig.stall_timeout_s, stop=stop, on_ready=ready)
-        else:
-            result = process.run_node_realtime(node, bus, name=name, options=options, stop=stop, n_steps=n_steps,
-                                               timing_to=args.timing_to, on_ready=ready)
-        if result.get("exit_reason") == "done":
-            process.announce_done(node=name, steps=result.get("steps"))
-    except BaseException as exc:
-        result.update(error=str(exc) or type(exc).__name__, stats=node.stats)
-        raise
-    finally:
-        process.write_stats(args.stats_out, result)
-        bus.shutdown()
-    return 0
-
-
 def run(args: argparse.Namespace) -> int:
-    return run_node(args, "plant")
+    from hil.run.node_process import run_node_process
+
+    return run_node_process(node_options(args), "plant")

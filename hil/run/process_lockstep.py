@@ -1,7 +1,7 @@
 """Lockstep driving loops of the node and gateway processes (protocol: docs/rig.md).
 
-Split from :mod:`hil.run.process`, which keeps the real-time loops, stop
-handling and ready lines; both use :mod:`hil.run.bus_io`.
+The real-time loops are :mod:`hil.run.process` (plant, ECU) and
+:mod:`hil.run.process_gateway`; all of them use :mod:`hil.run.bus_io`.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import can
 
 from hil.errors import SimulationError
 from hil.run.bus_io import batch_sender as _batch_sender, receiver as _receiver
+from hil.run.process_gateway import held_at_exit
 
 __all__ = ["Stopped", "run_node_lockstep", "run_gateway_lockstep"]
 
@@ -151,4 +152,4 @@ def run_gateway_lockstep(
         reason = "signal"
     stats = gw.stats
     return {"node": "gateway", "clock": "lockstep", "exit_reason": reason, "steps": k, "n_steps": n_steps,
-            "gateway": stats.summary(), "frames_lost": stats.frames_lost}
+            "gateway": stats.summary(), "frames_lost": stats.frames_lost, **held_at_exit(gw)}
