@@ -28,7 +28,8 @@ PACKAGE = ROOT / "hil"
 FLOORS: dict[str, int] = {
     # core: model code, configuration, buses, real-time primitives, the log format
     "__init__": 0, "errors": 0, "toml_table": 0, "model": 0, "paths": 0, "control": 0, "delay": 0,
-    "delay_models": 0, "disturbance": 0, "scenario": 0, "can": 0, "rt": 0, "mcaplog": 0,
+    "delay_models": 0, "delay_stream": 0, "quantize": 0, "disturbance": 0, "scenario": 0, "can": 0, "rt": 0,
+    "mcaplog": 0,
     # the offline simulator (and sweeps of it)
     "sim": 1, "sweep": 1,
     # the pure nodes
@@ -42,8 +43,14 @@ FLOORS: dict[str, int] = {
 }
 FLOOR_NAMES = ("core", "sim", "rig", "run", "logs", "cli")
 
-#: Import circles known and owned elsewhere: the logger's writer <-> recorder (being removed by its owner).
-KNOWN_CYCLES = {frozenset({"hil.mcaplog.writer", "hil.mcaplog.recorder"})}
+#: Import circles known and owned by the engineers of those packages, each through a function-level import
+#: (to be removed there; any other circle fails): the logger's writer <-> recorder; the design cache, read by
+#: gains and q_filter, computing its entries live from them; the simulator and its compiled kernel.
+KNOWN_CYCLES = {
+    frozenset({"hil.mcaplog.writer", "hil.mcaplog.recorder"}),
+    frozenset({"hil.control.design_cache", "hil.control.gains", "hil.control.q_filter"}),
+    frozenset({"hil.sim.closed_loop", "hil.sim.kernel"}),
+}
 
 
 def _module_name(path: Path) -> str:

@@ -32,7 +32,7 @@ def test_hil_help_imports_neither_scipy_nor_matplotlib():
 def test_node_processes_do_not_import_matplotlib(node):
     # What a node shell imports to run: its CLI module, the rig modules it steps and the bus.
     code = ("import sys; from hil.cli import {n} as m; from hil.cli.main import build_parser; build_parser(); "
-            "import hil.rig.plant, hil.rig.ecu, hil.rig.gateway, hil.rig.process, hil.rig.process_lockstep, "
+            "import hil.rig.plant, hil.rig.ecu, hil.rig.gateway, hil.run.process, hil.run.process_lockstep, "
             "hil.can.bus, hil.mcaplog.recorder; "
             "sys.exit(1 if [k for k in sys.modules if k.split('.')[0] == 'matplotlib'] else 0)").format(n=node)
     names = imported(code, module=False)

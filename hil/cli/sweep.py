@@ -33,7 +33,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.cli.progress import CountProgress
+    from hil.run.progress import CountProgress
     from hil.sweep.run import run_sweep
     from hil.sweep.spec import load_sweep
 
