@@ -16,15 +16,21 @@ Modes of ``hil_run(scenario, mode=...)``
 ----------------------------------------
 ``"lockstep"`` (default)
     :func:`hil.rig.lockstep.run_lockstep`: plant, gateway and ECU through
-    encoded frames in simulated time, deterministic on any machine. Metrics
-    from the nodes' own records: tracking (:func:`hil.sim.metrics.run_metrics`
-    of the true ``e_y`` and the commands), the delays the gateway applied,
-    frames it lost, fail-safe entries, and the offline simulation for
-    ``max_abs_ey_diff_sim_m``. Timing metrics (jitter, wake latency, deadline
-    misses) are not measured in simulated time. With ``mcap=True`` the frames
-    are logged and analysed exactly as ``hil check`` does.
+    encoded frames in simulated time, deterministic on any machine. Every
+    frame is logged (:func:`hil.logs.synth.lockstep_run_mcap`) and the log
+    analysed exactly as ``hil check`` does: the metrics are the run's
+    :class:`~hil.logs.metrics.RunMetrics`, one definition for every
+    producer. Timing metrics (jitter, wake latency, deadline misses) are not
+    measured in simulated time. With ``mcap=True`` the log is kept
+    (``run.path``), else it is removed after the analysis.
+``"rig"``
+    ``hil run``'s orchestrator (:func:`hil.run.orchestrator.run_scenario`):
+    broker, logger, gateway, plant and ECU as processes, on the scenario's
+    clock (or ``clock=``); then ``summary.json`` as ``hil run`` writes it
+    (:func:`hil.logs.summary.summarize_run`), whose ``metrics`` are the run's.
 ``"sim"``
-    The offline simulator only (:func:`hil.sim.closed_loop.simulate`): tracking metrics.
+    The offline simulator only (:func:`hil.sim.scenario_run.simulate_scenario`): the
+    tracking metrics of :func:`hil.logs.metrics.tracking_metrics` on the simulated trace.
 
 ``hil_run.load(RUN)`` analyses a recorded run (``runs/<name>/`` or a
 ``.mcap``) like ``hil check``, host probe included.
@@ -55,14 +61,14 @@ class HilRun:
     ----------
     name : str
     mode : str
-        ``lockstep``, ``sim`` or ``recorded``.
+        ``lockstep``, ``rig``, ``sim`` or ``recorded``.
     metrics : dict
         Metric name -> value (NaN: not measured), as budgets name them.
     path : Path or None
         The MCAP, when there is one.
     result : object
-        The :class:`~hil.rig.lockstep.LockstepResult`, :class:`~hil.sim.closed_loop.SimResult`
-        or :class:`~hil.logs.analysis.RunAnalysis`.
+        The :class:`~hil.logs.analysis.RunAnalysis` (lockstep, recorded), the ``summary.json`` dict (rig)
+        or the :class:`~hil.sim.closed_loop.SimResult` (sim).
     host_probe : HostProbe or None
     """
 
@@ -84,12 +90,6 @@ class HilRun:
         return write_report(a, out_dir)
 
 
-def _nan_metrics() -> dict:
-    from hil.logs.budget import BASE_METRICS
-
-    return {k: math.nan for k in BASE_METRICS}
-
-
 def load_run(run) -> HilRun:
     """A recorded run (``runs/<name>/`` or a ``.mcap``), analysed as ``hil check`` does."""
     from hil.logs.analysis import analyse_run
@@ -99,61 +99,53 @@ def load_run(run) -> HilRun:
                   host_probe=a.host_probe)
 
 
-def run_scenario(scenario, *, mode: str = "lockstep", n_steps: int | None = None, duration_s: float | None = None,
-                 mcap: bool = False, out_dir=None) -> HilRun:
-    """Run a scenario TOML in lockstep or in the offline simulator (see the module docstring)."""
-    import numpy as np
-
-    from hil.scenario import load_scenario
-    from hil.sim.metrics import run_metrics
+def _sim_metrics(scen) -> HilRun:
+    from hil.logs.metrics import RunMetrics, tracking_metrics
     from hil.sim.scenario_run import simulate_scenario
 
+    sim = simulate_scenario(scen)
+    _, e_y, steer = sim.trace(0)
+    m = tracking_metrics(e_y, steer, scen.dt_s)
+    metrics = RunMetrics(**m, sim_max_abs_ey_m=m["max_abs_ey_m"], max_abs_ey_diff_sim_m=0.0).as_dict()
+    return HilRun(name=scen.name, mode="sim", metrics=metrics, result=sim)
+
+
+def _rig_run(scenario, *, clock, duration_s, out_dir) -> HilRun:
+    from hil.logs.summary import summarize_run
+    from hil.run.orchestrator import RunOptions, run_scenario
+
+    options = RunOptions(scenario_file=Path(scenario), out_dir=Path(out_dir if out_dir is not None else "runs"),
+                         clock=clock, duration_s=duration_s, plots=False, progress=False)
+    outcome = run_scenario(options)
+    summary = summarize_run(outcome, plots=False)
+    metrics = {k: (math.nan if v is None else float(v)) for k, v in summary["metrics"].items()}
+    from hil.rt.hostprobe import read_host_probe
+
+    return HilRun(name=summary["scenario"], mode="rig", metrics=metrics, path=outcome.run_dir / "run.mcap",
+                  result=summary, host_probe=read_host_probe(None, summary))
+
+
+def run_scenario(scenario, *, mode: str = "lockstep", n_steps: int | None = None, duration_s: float | None = None,
+                 mcap: bool = False, out_dir=None, clock: str | None = None) -> HilRun:
+    """Run a scenario in lockstep, on the rig's processes or in the offline simulator (see the module docstring)."""
+    import tempfile
+
+    from hil.logs.analysis import analyse_run
+    from hil.logs.synth import lockstep_run_mcap
+    from hil.scenario import load_scenario
+
+    if mode not in ("lockstep", "rig", "sim"):
+        raise ValueError(f"mode must be 'lockstep', 'rig' or 'sim', got {mode!r}")
     scen = load_scenario(scenario)
-    m = _nan_metrics()
-    if mode not in ("lockstep", "sim"):
-        raise ValueError(f"mode must be 'lockstep' or 'sim', got {mode!r}")
-    if mode == "sim" or not mcap:
-        sim = simulate_scenario(scen)
-        _, ey_sim, _ = sim.trace(0)
     if mode == "sim":
-        rm = sim.metrics[0]
-        m.update({k: float(getattr(rm, k)) for k in ("max_abs_ey_m", "rms_ey_m", "max_abs_steer_rad",
-                                                     "max_steer_rate_rad_s")})
-        m["sim_max_abs_ey_m"] = rm.max_abs_ey_m
-        m["max_abs_ey_diff_sim_m"] = 0.0
-        return HilRun(name=scen.name, mode="sim", metrics=m, result=sim)
-    if mcap:
-        from hil.logs.analysis import analyse_run
-        from hil.logs.synth import lockstep_run_mcap
-
-        out = Path(out_dir if out_dir is not None else ".") / f"{scen.name}.mcap"
-        res, path = lockstep_run_mcap(scenario, out, n_steps=n_steps, duration_s=duration_s)
+        return _sim_metrics(scen)
+    if mode == "rig":
+        return _rig_run(scenario, clock=clock, duration_s=duration_s, out_dir=out_dir)
+    with tempfile.TemporaryDirectory(prefix="hil-lockstep-") as tmp:
+        out = Path(out_dir if mcap and out_dir is not None else (Path.cwd() if mcap else tmp)) / f"{scen.name}.mcap"
+        _, path = lockstep_run_mcap(scenario, out, n_steps=n_steps, duration_s=duration_s)
         a = analyse_run(path)
-        return HilRun(name=scen.name, mode="lockstep", metrics=a.metrics(), path=path, result=a)
-    from hil.rig.lockstep import run_lockstep
-
-    res = run_lockstep(scen, n_steps=n_steps, duration_s=duration_s)
-    rm = run_metrics(res.e_y_m, res.steer_rad, res.dt_s, divergence_bound_m=1.0)
-    m.update({k: float(getattr(rm, k)) for k in ("max_abs_ey_m", "rms_ey_m", "max_abs_steer_rad",
-                                                 "max_steer_rate_rad_s")})
-    n = min(res.e_y_m.size, ey_sim.size)
-    m["sim_max_abs_ey_m"] = float(np.max(np.abs(ey_sim[:n]))) if n else math.nan
-    m["max_abs_ey_diff_sim_m"] = float(np.max(np.abs(res.e_y_m[:n] - ey_sim[:n]))) if n else math.nan
-    gw = res.gateway
-    for d in ("fwd", "back"):
-        st = gw.direction(d)
-        a = np.asarray(st.applied_s, dtype=float)
-        if a.size:
-            for p, q in (("p50", 50), ("p90", 90), ("p99", 99), ("p99_9", 99.9)):
-                m[f"delay_{d}_{p}_s"] = float(np.percentile(a, q))
-            m[f"delay_{d}_max_s"] = float(a.max())
-            m[f"delay_{d}_mean_s"] = float(a.mean())
-        m[f"frames_lost.{d}"] = float(st.lost)
-    m["frames_lost"] = float(gw.frames_lost)
-    m["failsafe_events"] = float(res.plant.failsafe_events + res.ecu.failsafe_events)
-    m["frames_total"] = float(sum(sum(c.values()) for c in res.frame_counts.values()))
-    m["duration_s"] = res.n_steps * res.dt_s
-    return HilRun(name=scen.name, mode="lockstep", metrics=m, result=res)
+    return HilRun(name=scen.name, mode="lockstep", metrics=a.metrics(), path=path if mcap else None, result=a)
 
 
 def assert_budget(run: HilRun, budget, *, junit: str | os.PathLike | None = None) -> None:
@@ -182,9 +174,9 @@ class _RunFactory:
         self.tmp_path = tmp_path
 
     def __call__(self, scenario, *, mode: str = "lockstep", n_steps: int | None = None,
-                 duration_s: float | None = None, mcap: bool = False) -> HilRun:
+                 duration_s: float | None = None, mcap: bool = False, clock: str | None = None) -> HilRun:
         return run_scenario(scenario, mode=mode, n_steps=n_steps, duration_s=duration_s, mcap=mcap,
-                            out_dir=self.tmp_path)
+                            out_dir=self.tmp_path, clock=clock)
 
     @staticmethod
     def load(run) -> HilRun:
@@ -193,7 +185,7 @@ class _RunFactory:
 
 @pytest.fixture
 def hil_run(tmp_path) -> _RunFactory:
-    """Run a scenario (``hil_run(path, mode="lockstep"|"sim", mcap=False)``) or ``hil_run.load(run)``."""
+    """Run a scenario (``hil_run(path, mode="lockstep"|"rig"|"sim", mcap=False)``) or ``hil_run.load(run)``."""
     return _RunFactory(tmp_path)
 
 

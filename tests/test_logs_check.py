@@ -17,18 +17,7 @@ from hil.logs.synth import simulate_realtime_run
 
 XSD = xmlschema.XMLSchema(Path(__file__).parent / "data" / "junit.xsd")
 
-SCENARIO = """name = "check_run"
-settle_s = 0.2
-[path]
-maneuver = "single_lane_change"
-lead_in_m = 2.0
-change_length_m = 8.0
-run_out_m = 4.0
-blend_m = 2.0
-lane_offset_m = 0.5
-[controller]
-name = "cdob_pid"
-[gateway]
+GATEWAY = """[gateway]
 seed = 2
 fwd = { kind = "uniform", min_s = 0.008, max_s = 0.012 }
 """
@@ -39,9 +28,9 @@ def _probe(p99: float) -> HostProbe:
 
 
 @pytest.fixture(scope="module")
-def run_folder(tmp_path_factory):
+def run_folder(tmp_path_factory, scenario_toml):
     d = tmp_path_factory.mktemp("check")
-    (d / "s.toml").write_text(SCENARIO)
+    (d / "s.toml").write_text(scenario_toml("check_run", tables=GATEWAY))
     folder = d / "runs" / "check_run"
     folder.mkdir(parents=True)
     simulate_realtime_run(d / "s.toml", folder / "run.mcap", n_steps=800, plant_wake_max_s=100e-6,

@@ -169,26 +169,12 @@ def test_hand_made_candump_decodes_to_the_values_encoded_with_cantools(tmp_path)
 
 # ------------------------------------------------------------------ round trips through the export formats
 
-SCENARIO = """name = "logs_decode"
-settle_s = 0.2
-[path]
-maneuver = "single_lane_change"
-lead_in_m = 2.0
-change_length_m = 8.0
-run_out_m = 4.0
-blend_m = 2.0
-lane_offset_m = 0.5
-[controller]
-name = "cdob_pid"
-[delay]
-fwd_s = 0.01
-"""
 
 
 @pytest.fixture(scope="module")
-def rig_mcap(tmp_path_factory):
+def rig_mcap(tmp_path_factory, scenario_toml):
     d = tmp_path_factory.mktemp("decode")
-    (d / "s.toml").write_text(SCENARIO)
+    (d / "s.toml").write_text(scenario_toml("logs_decode", tables="[delay]\nfwd_s = 0.01\n"))
     _, path = lockstep_run_mcap(d / "s.toml", d / "run.mcap", n_steps=600, t0_s=1.7e9)
     return path
 

@@ -11,20 +11,7 @@ from hil.pytest_plugin import HilRun, assert_budget, run_scenario
 
 pytest_plugins = ["pytester"]
 
-SCENARIO = """name = "plugin_run"
-settle_s = 0.2
-[path]
-maneuver = "single_lane_change"
-lead_in_m = 2.0
-change_length_m = 8.0
-run_out_m = 4.0
-blend_m = 2.0
-lane_offset_m = 0.5
-[controller]
-name = "cdob_pid"
-[delay]
-fwd_s = 0.01
-"""
+DELAY = "[delay]\nfwd_s = 0.01\n"
 
 
 def test_the_plugin_is_registered_as_a_pytest11_entry_point():
@@ -33,12 +20,12 @@ def test_the_plugin_is_registered_as_a_pytest11_entry_point():
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
+def recorded(tmp_path_factory, scenario_toml):
     # Module scope: set up before pytester's per-test snapshot of sys.modules, which would
     # otherwise unload numpy/scipy extension modules imported here (they cannot load twice).
     d = tmp_path_factory.mktemp("plugin")
     scenario = d / "s.toml"
-    scenario.write_text(SCENARIO)
+    scenario.write_text(scenario_toml("plugin_run", tables=DELAY))
     run_scenario(scenario, mode="sim")
     simulate_realtime_run(scenario, d / "run.mcap", n_steps=300, host_probe={"wake_latency_p99_s": "0.01"})
     return scenario, d / "run.mcap"
@@ -67,9 +54,9 @@ def test_recorded_run_on_a_noisy_host(hil_run, assert_budget):
     result.stdout.fnmatch_lines(["*SKIPPED*host too noisy*"])
 
 
-def test_sim_mode_and_mcap_mode(tmp_path):
+def test_sim_mode_and_mcap_mode(tmp_path, scenario_toml):
     scenario = tmp_path / "s.toml"
-    scenario.write_text(SCENARIO)
+    scenario.write_text(scenario_toml("plugin_run", tables=DELAY))
     sim = run_scenario(scenario, mode="sim")
     assert sim.mode == "sim" and sim.metrics["max_abs_ey_m"] > 0 and sim.path is None
     logged = run_scenario(scenario, n_steps=300, mcap=True, out_dir=tmp_path)

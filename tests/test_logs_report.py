@@ -23,18 +23,7 @@ from hil.logs.report import envelope, write_report
 from hil.logs.synth import simulate_realtime_run
 from hil.rt.stats import Distribution
 
-SCENARIO = """name = "report_jitter"
-settle_s = 0.2
-[path]
-maneuver = "single_lane_change"
-lead_in_m = 2.0
-change_length_m = 8.0
-run_out_m = 4.0
-blend_m = 2.0
-lane_offset_m = 0.5
-[controller]
-name = "cdob_pid"
-[gateway]
+GATEWAY = """[gateway]
 seed = 11
 fwd = { kind = "uniform", min_s = 0.005, max_s = 0.015 }
 back = { kind = "constant", delay_s = 0.0005 }
@@ -50,9 +39,9 @@ TOL_S = 1e-9
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, scenario_toml):
     d = tmp_path_factory.mktemp("report")
-    (d / "s.toml").write_text(SCENARIO)
+    (d / "s.toml").write_text(scenario_toml("report_jitter", tables=GATEWAY))
     folder = d / "runs" / "report_jitter"
     folder.mkdir(parents=True)
     probe = {"wake_latency_p50_s": "5e-05", "wake_latency_p99_s": "0.0004", "wake_latency_max_s": "0.02",

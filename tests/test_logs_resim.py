@@ -14,29 +14,16 @@ from hil.errors import ConfigError
 from hil.logs.resim import parse_gains, resimulate
 from hil.logs.synth import lockstep_run_mcap, simulate_realtime_run
 
-SCENARIO = """name = "resim_run"
-settle_s = 0.2
-[path]
-maneuver = "single_lane_change"
-lead_in_m = 2.0
-change_length_m = 8.0
-run_out_m = 4.0
-blend_m = 2.0
-lane_offset_m = 0.5
-[controller]
-name = "{controller}"
-[delay]
-fwd_s = 0.02
-"""
+DELAY = "[delay]\nfwd_s = 0.02\n"
 # Half a DELTA_F step: the recorded command is the controller's output rounded to the DBC's
 # 1e-5 rad per bit, so |recorded - resim| <= q / 2 for the same controller.
 Q_HALF = quantization_step(load_dbc().get_message_by_name("STEERING_CMD"), "DELTA_F") / 2
 
 
 @pytest.fixture(scope="module", params=["cdob_pid", "pid"])
-def lockstep_log(request, tmp_path_factory):
+def lockstep_log(request, tmp_path_factory, scenario_toml):
     d = tmp_path_factory.mktemp("resim")
-    (d / "s.toml").write_text(SCENARIO.format(controller=request.param))
+    (d / "s.toml").write_text(scenario_toml("resim_run", controller=request.param, tables=DELAY))
     res, path = lockstep_run_mcap(d / "s.toml", d / "run.mcap", n_steps=900)
     return res, path
 
@@ -61,16 +48,16 @@ def test_a_changed_gain_diverges_and_says_where(lockstep_log):
     assert abs(d["recorded_rad"] - d["resim_rad"]) > r.tolerance_rad
 
 
-def test_another_controller_diverges(tmp_path):
-    (tmp_path / "s.toml").write_text(SCENARIO.format(controller="cdob_pid"))
+def test_another_controller_diverges(tmp_path, scenario_toml):
+    (tmp_path / "s.toml").write_text(scenario_toml("resim_run", tables=DELAY))
     _, path = lockstep_run_mcap(tmp_path / "s.toml", tmp_path / "run.mcap", n_steps=700)
     assert resimulate(path, controller="pid").diverged
 
 
-def test_resim_of_a_realtime_run_with_jittered_inputs(tmp_path):
+def test_resim_of_a_realtime_run_with_jittered_inputs(tmp_path, scenario_toml):
     # Inputs arrive at jittered times and the ECU holds e_y between them; matching by STEP
     # still gives every command its input, so the same controller reproduces the run.
-    (tmp_path / "s.toml").write_text(SCENARIO.format(controller="cdob_pid").replace(
+    (tmp_path / "s.toml").write_text(scenario_toml("resim_run", tables=DELAY).replace(
         "[delay]\nfwd_s = 0.02", '[gateway]\nseed = 4\nback = { kind = "uniform", min_s = 0.0002, max_s = 0.0015 }'))
     simulate_realtime_run(tmp_path / "s.toml", tmp_path / "run.mcap", n_steps=800, ecu_wake_max_s=300e-6)
     r = resimulate(tmp_path / "run.mcap")

@@ -38,6 +38,8 @@ from hil.scenario import GatewayConfig, load_scenario, plan_run, run_steps
 from hil.sim.closed_loop import simulate
 from hil.sim.scenario_run import run_spec
 
+from conftest import assert_hil_check_agrees_with_summary
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = sorted((ROOT / "rig" / "scenarios").glob("*.toml"))
 SMOKE = ROOT / "rig" / "scenarios" / "smoke.toml"
@@ -351,6 +353,8 @@ def hil_run(tmp_path, *args, name="run", kill=None):
     run_dir = out / name
     summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else None
     _assert_no_strays(_pids(stderr), str(out))
+    if summary is not None:
+        assert_hil_check_agrees_with_summary(run_dir)  # every run of the suite: one definition of each metric
     return p.returncode, stdout, stderr, run_dir, summary
 
 

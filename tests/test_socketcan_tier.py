@@ -62,6 +62,8 @@ from hil.scenario import load_scenario
 from hil.scenario import plan_run
 from hil.sim.scenario_run import run_spec
 
+from conftest import assert_hil_check_agrees_with_summary
+
 pytestmark = pytest.mark.socketcan
 
 #: Environment variable naming a JSON file with the embedded-bus lockstep trace of
@@ -190,7 +192,10 @@ def hil_run(scenario: Path, out: Path, *, bus: str, extra: tuple = ()) -> tuple[
     code = hil("run", scenario, "--bus", bus, "--out", out, "--no-plots", "--probe-s", "0", "--no-progress",
                "--no-rt", "--ready-timeout", READY_TIMEOUT_S, *extra)
     name = load_scenario(scenario).name
-    return code, out / name, time.monotonic() - t0
+    wall = time.monotonic() - t0
+    if (out / name / "summary.json").exists():
+        assert_hil_check_agrees_with_summary(out / name)  # every run of the suite: one definition of each metric
+    return code, out / name, wall
 
 
 def tracking_trace(mcap: Path) -> tuple[list[int], list[float]]:

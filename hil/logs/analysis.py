@@ -9,20 +9,19 @@ What ``hil report`` shows and ``hil check`` judges. Sources, all in the MCAP:
   ``STEERING_CMD.DELTA_F`` as the ECU sent it, fail-safe entries from the
   heartbeats' ``NODE_STATE``;
 * ``/timing/<node>`` -> wake latency, compute time, deadline misses per node;
-* the attached scenario -> the offline simulation of the same scenario
-  (:func:`hil.sim.closed_loop.simulate`), compared step by step with the rig's
-  ``e_y`` (``TRACKING_STATE.STEP`` is the plant step); with a delay *model* on the
-  gateway the simulation uses a constant delay at the model's midpoint
-  ``(min + max) / 2``, rounded to whole steps, and it covers the scenario's own
-  length (path / speed + settle), not a longer ``[rig].duration_s``;
+* the attached scenario -> the run's plan, and the offline simulation of it
+  (:func:`hil.logs.offline.offline_comparison`), compared step by step with the
+  rig's ``e_y`` (``TRACKING_STATE.STEP`` is the plant step);
 * the ``hil.host_probe`` record (or ``summary.json`` beside the MCAP) -> host noise.
 
-Headline metrics (:meth:`RunAnalysis.metrics`, the names budgets use) take the
-worst case over the rig's nodes and over each cyclic message *on the segment
-of its sender* (the DBC's transmitter: ECU -> ``ecu``, PLANT -> ``plant``);
-the jitter a message has on the far segment is the gateway's delay jitter,
-reported per message (``period_jitter_p99_s.TRACKING_STATE@ecu``) but not in
-the headline.
+Beside the MCAP, a run folder of ``hil run`` holds its processes' own counters
+(``nodes/<node>.json``, :mod:`hil.logs.counters`) and its outcome record
+(``outcome.json``: the clock and duration it ran with); the analysis reads
+them too. :meth:`RunAnalysis.run_metrics` is the run's
+:class:`~hil.logs.metrics.RunMetrics`, the one definition of every metric
+(:mod:`hil.logs.metrics`); frames that did not arrive are accounted for by
+cause in :attr:`RunAnalysis.frames_accounting` (:mod:`hil.logs.loss`); the
+offline comparison is :mod:`hil.logs.offline`.
 """
 
 from __future__ import annotations
@@ -37,18 +36,16 @@ from pathlib import Path
 import numpy as np
 
 from hil.errors import LogError
+from hil.logs.counters import NODES, LoopFigures, RunCounters
 from hil.logs.decode import DecodedLog, Decoder
+from hil.logs.jitter import PeriodJitter, match_delays, node_timing, period_jitter
+from hil.logs.loss import DIRECTIONS, SENDER_SEGMENT, FrameAccounting, account_frames
+from hil.logs.offline import SimComparison, offline_comparison
 from hil.rt.hostprobe import HostProbe, read_host_probe
-from hil.logs.jitter import DelayMatch, NodeTiming, PeriodJitter, match_delays, node_timing, period_jitter
 
 __all__ = ["SENDER_SEGMENT", "DIRECTIONS", "TrackingStats", "SimComparison", "RunAnalysis", "resolve_run",
-           "analyse_run", "unwrap_step"]
+           "analyse_run", "unwrap_step", "per_step"]
 
-#: DBC transmitter -> the segment it sits on.
-SENDER_SEGMENT = {"ECU": "ecu", "PLANT": "plant"}
-#: Gateway directions: (source segment, destination segment, transmitter).
-DIRECTIONS = {"fwd": ("ecu", "plant", "ECU"), "back": ("plant", "ecu", "PLANT")}
-_PCT = ("p50", "p90", "p99", "p99_9", "max")
 _FAILSAFE_STATE = 3  # NodeState.FAILSAFE
 
 
@@ -63,6 +60,15 @@ def unwrap_step(step: np.ndarray, bits: int = 16) -> np.ndarray:
     return s + wraps * (1 << bits)
 
 
+def per_step(steps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, values)`` with one value per step >= 0: the first logged frame of each (a repeat is ignored)."""
+    steps = np.asarray(steps, dtype=np.int64)
+    values = np.asarray(values, dtype=float)
+    keep = steps >= 0
+    uniq, first = np.unique(steps[keep], return_index=True)
+    return uniq, values[keep][first]
+
+
 @dataclass
 class TrackingStats:
     """Tracking error and steering of the run (as sent on the bus).
@@ -70,12 +76,14 @@ class TrackingStats:
     Attributes
     ----------
     max_abs_ey_m, rms_ey_m : float
-        Of ``TRACKING_STATE.E_Y`` on the plant's segment.
+        Of the per-step ``e_y`` (:func:`hil.logs.metrics.tracking_metrics`).
     max_abs_steer_rad, max_steer_rate_rad_s : float
         Of ``STEERING_CMD.DELTA_F`` on the ECU's segment (rate: step differences / dt).
     steps : ndarray
-        Plant steps of the ``e_y`` samples (unwrapped ``STEP``).
-    e_y_m, steer_rad : ndarray
+        The plant steps logged (unwrapped ``STEP``, each once, increasing).
+    e_y_m : ndarray
+        ``TRACKING_STATE.E_Y`` on the plant's segment: the first frame of each of those steps.
+    steer_rad : ndarray
     steer_t_s : ndarray
         Receive time of the commands [s since the first frame].
     """
@@ -88,35 +96,6 @@ class TrackingStats:
     e_y_m: np.ndarray = field(repr=False)
     steer_rad: np.ndarray = field(repr=False)
     steer_t_s: np.ndarray = field(repr=False)
-
-
-@dataclass
-class SimComparison:
-    """The rig's ``e_y`` against the offline simulation of its scenario.
-
-    Attributes
-    ----------
-    delay_fwd_s, delay_back_s : float
-        Constant delays the simulation used [s].
-    steps : int
-        Plant steps compared.
-    sim_max_abs_ey_m, sim_rms_ey_m : float
-        Of the simulation over those steps.
-    max_abs_ey_diff_m, rms_ey_diff_m : float
-        Of rig minus simulation at equal steps.
-    t_s, e_y_sim_m : ndarray
-        The simulation's trace.
-    """
-
-    delay_fwd_s: float
-    delay_back_s: float
-    steps: int
-    sim_max_abs_ey_m: float
-    sim_rms_ey_m: float
-    max_abs_ey_diff_m: float
-    rms_ey_diff_m: float
-    t_s: np.ndarray = field(repr=False)
-    e_y_sim_m: np.ndarray = field(repr=False)
 
 
 @dataclass
@@ -140,6 +119,11 @@ class RunAnalysis:
     summary_json: dict | None
     notes: list
     decoded: DecodedLog = field(repr=False)
+    counters: RunCounters = field(default_factory=RunCounters, repr=False)
+    loops: dict = field(default_factory=dict)
+    frames_accounting: FrameAccounting = field(default_factory=FrameAccounting)
+    plan: object = field(default=None, repr=False)
+    _metrics: object = field(default=None, repr=False, compare=False)
 
     def headline_jitter(self) -> list[PeriodJitter]:
         """The message/segment pairs the headline jitter metrics cover (senders' own segments)."""
@@ -152,50 +136,28 @@ class RunAnalysis:
                 return SENDER_SEGMENT[s]
         return None
 
+    def failsafe_entries(self) -> dict[str, int]:
+        """Fail-safe entries per node (plant, ECU): the node's own count, else its heartbeats' in the log."""
+        out = {}
+        for node in ("plant", "ecu"):
+            st = self.counters.node_stats(node)
+            if st is not None and "failsafe_events" in st:
+                out[node] = int(st["failsafe_events"])
+            elif node in self.failsafe_events:
+                out[node] = self.failsafe_events[node]
+        return out
+
+    def run_metrics(self):
+        """The run's :class:`~hil.logs.metrics.RunMetrics` (computed once)."""
+        if self._metrics is None:
+            from hil.logs.metrics import compute_metrics
+
+            self._metrics = compute_metrics(self)
+        return self._metrics
+
     def metrics(self) -> dict[str, float]:
         """Flat ``name -> value`` of every figure a budget can limit (NaN: not measured in this run)."""
-        nan = math.nan
-        m: dict[str, float] = {"frames_total": float(sum(self.frames.values())), "duration_s": self.duration_s}
-        for seg, n in self.frames.items():
-            m[f"frames.{seg}"] = float(n)
-        head = self.headline_jitter()
-        for p in _PCT:
-            vals = [getattr(pj.jitter, f"{p}_s") for pj in head if pj.jitter.n]
-            m[f"period_jitter_{p}_s"] = max(vals) if vals else nan
-        m["late_frames"] = float(sum(pj.late_frames for pj in head)) if head else nan
-        m["cycles_missed"] = float(sum(pj.cycles_missed for pj in head)) if head else nan
-        for pj in self.messages:
-            for p in ("p50", "p99", "max"):
-                m[f"period_jitter_{p}_s.{pj.key}"] = getattr(pj.jitter, f"{p}_s")
-            m[f"late_frames.{pj.key}"] = float(pj.late_frames)
-        nodes = [t for t in self.nodes.values() if t.cycles]
-        for p in _PCT:
-            vals = [getattr(t.wake_latency, f"{p}_s") for t in nodes]
-            m[f"wake_latency_{p}_s"] = max(vals) if vals else nan
-        m["compute_max_s"] = max((t.compute.max_s for t in nodes), default=nan)
-        m["deadline_misses"] = float(sum(t.deadline_misses for t in nodes)) if nodes else nan
-        for t in nodes:
-            m[f"deadline_misses.{t.node}"] = float(t.deadline_misses)
-            for p in ("p50", "p99", "max"):
-                m[f"wake_latency_{p}_s.{t.node}"] = getattr(t.wake_latency, f"{p}_s")
-        lost = []
-        for d, dm in self.delays.items():
-            for p in _PCT:
-                m[f"delay_{d}_{p}_s"] = getattr(dm.delay, f"{p}_s")
-            m[f"delay_{d}_mean_s"] = dm.delay.mean_s
-            m[f"frames_lost.{d}"] = float(dm.lost)
-            lost.append(dm.lost)
-        m["frames_lost"] = float(sum(lost)) if lost else nan
-        tr = self.tracking
-        for k in ("max_abs_ey_m", "rms_ey_m", "max_abs_steer_rad", "max_steer_rate_rad_s"):
-            m[k] = getattr(tr, k) if tr is not None else nan
-        sim = self.sim
-        m["sim_max_abs_ey_m"] = sim.sim_max_abs_ey_m if sim else nan
-        m["max_abs_ey_diff_sim_m"] = sim.max_abs_ey_diff_m if sim else nan
-        m["rms_ey_diff_sim_m"] = sim.rms_ey_diff_m if sim else nan
-        m["failsafe_events"] = float(sum(self.failsafe_events.values())) if self.failsafe_events else nan
-        m["host_noise_p99_s"] = self.host_probe.wake_latency_p99_s if self.host_probe else nan
-        return m
+        return self.run_metrics().as_dict()
 
     def to_dict(self) -> dict:
         """JSON-ready summary (``report.json``)."""
@@ -258,47 +220,105 @@ def _scenario(text: str | None):
         return None, f"the attached scenario does not load ({str(exc).splitlines()[0][:160]})"
 
 
-def _simulate(scenario, steps: np.ndarray, e_y: np.ndarray) -> tuple[SimComparison | None, str]:
-    from dataclasses import replace
-
+def _plan_of(scenario, outcome):
+    """The run's plan: the attached scenario with the clock and duration it ran with (``outcome.json``)."""
     from hil.errors import HilError
     from hil.scenario import plan_run
-    from hil.sim.closed_loop import simulate
-    from hil.sim.scenario_run import run_spec
 
+    if scenario is None:
+        return None, "no scenario attached"
     try:
-        plan = plan_run(scenario)
-        delays = {d: plan.delay_steps(d) * plan.dt_s for d in ("fwd", "back")}
-        spec = replace(run_spec(plan), delay_fwd_s=delays["fwd"], delay_back_s=delays["back"])
-        res = simulate([spec], config=scenario.controller_config(), settle_s=scenario.settle_s)
+        if outcome is not None:
+            return plan_run(scenario, clock=outcome.clock, duration_s=outcome.duration_s), ""
+        return plan_run(scenario), ""
     except HilError as exc:
-        return None, f"offline simulation not possible: {str(exc).splitlines()[0][:160]}"
-    t_sim, ey_sim, _ = res.trace(0)
-    keep = (steps >= 0) & (steps < ey_sim.size)
-    if not keep.any():
-        return None, "no plant step of the run falls inside the simulation"
-    diff = e_y[keep] - ey_sim[steps[keep]]
-    covered = ey_sim[: int(steps[keep].max()) + 1]
-    return SimComparison(
-        delay_fwd_s=delays["fwd"], delay_back_s=delays["back"], steps=int(keep.sum()),
-        sim_max_abs_ey_m=float(np.max(np.abs(covered))), sim_rms_ey_m=float(np.sqrt(np.mean(covered ** 2))),
-        max_abs_ey_diff_m=float(np.max(np.abs(diff))), rms_ey_diff_m=float(np.sqrt(np.mean(diff ** 2))),
-        t_s=t_sim, e_y_sim_m=ey_sim,
-    ), ""
+        return None, f"the run cannot be planned ({str(exc).splitlines()[0][:160]})"
 
 
-def analyse_run(run, *, simulate: bool = True, dbc=None, table=None) -> RunAnalysis:
+def _tracking(decoded, table, dt: float, t_first: int) -> TrackingStats | None:
+    """One ``e_y`` per plant step (the first frame of each) on the plant segment, the commands on the ECU's."""
+    from hil.logs.metrics import tracking_metrics
+
+    seg_p = "plant" if "plant" in table.segments else None
+    seg_e = "ecu" if "ecu" in table.segments else None
+    _, e_y = decoded.signal("TRACKING_STATE", "E_Y", seg_p)
+    _, step = decoded.signal("TRACKING_STATE", "STEP", seg_p)
+    t_cmd, steer = decoded.signal("STEERING_CMD", "DELTA_F", seg_e)
+    if not (e_y.size or steer.size):
+        return None
+    steps, e_y = per_step(unwrap_step(step), e_y)
+    steer = np.asarray(steer, dtype=float)
+    m = tracking_metrics(e_y, steer, dt)
+    return TrackingStats(**m, steps=steps, e_y_m=e_y, steer_rad=steer, steer_t_s=(t_cmd - t_first) / 1e9)
+
+
+def _period_jitter(decoded, table) -> list[PeriodJitter]:
+    """Every cyclic DBC message on every segment it was seen on."""
+    out = []
+    for name, cols in decoded.messages.items():
+        msg = cols.decoder.message
+        if not msg.cycle_time:
+            continue
+        for code, seg in enumerate(table.segments):
+            rows = cols.rows[table.segment[cols.rows] == code]
+            if rows.size >= 3:
+                out.append(period_jitter(np.sort(table.time_ns[rows]), msg.cycle_time / 1000.0, message=name,
+                                         segment=seg))
+    return out
+
+
+def _delays(decoded, table) -> dict:
+    """The injected delay per direction: the senders' frames matched across the segments."""
+    out = {}
+    for d, (src, dst, sender) in DIRECTIONS.items():
+        if src in table.segments and dst in table.segments:
+            ids = [c.decoder.frame_id for c in decoded.messages.values()
+                   if sender in (c.decoder.message.senders or ()) and not c.decoder.is_extended]
+            if ids:
+                out[d] = match_delays(table, src, dst, ids, direction=d)
+    return out
+
+
+def _heartbeat_failsafes(decoded, table) -> dict[str, int]:
+    """Fail-safe entries per node, from its heartbeats' ``NODE_STATE`` on its own segment."""
+    out = {}
+    for node, status, seg in (("ecu", "ECU_STATUS", "ecu"), ("plant", "PLANT_STATUS", "plant")):
+        _, state = decoded.signal(status, "NODE_STATE", seg if seg in table.segments else None)
+        if state.size:
+            s = np.asarray(state) == _FAILSAFE_STATE
+            out[node] = int(np.count_nonzero(s[1:] & ~s[:-1]) + int(s[0]))
+    return out
+
+
+def _loops(counters: RunCounters, timing: dict) -> dict[str, LoopFigures]:
+    """Each node's loop figures: its exit statistics (every cycle), else its ``/timing`` channel."""
+    out = {}
+    for node in sorted(set(NODES) | set(timing)):
+        fig = counters.loop(node)
+        t = timing.get(node)
+        if fig is None and t is not None and t.cycles:
+            fig = LoopFigures(node=node, cycles=t.cycles, deadline_misses=t.deadline_misses,
+                              wake_latency=t.wake_latency, compute=t.compute, source=f"/timing/{node}")
+        if fig is not None:
+            out[node] = fig
+    return out
+
+
+def analyse_run(run, *, simulate: bool = True, dbc=None, table=None, plan=None) -> RunAnalysis:
     """Analyse a run (``runs/<name>/`` folder or a ``run.mcap``).
 
     Parameters
     ----------
     run : str or Path
     simulate : bool
-        Compare with the offline simulation of the attached scenario.
+        Compare with the offline simulation of the run (its plan).
     dbc : path or cantools Database, optional
         Decode with this DBC instead of the attached one.
     table : FrameTable, optional
         The run's frames if already read (saves reading them again).
+    plan : hil.scenario.RunPlan, optional
+        The run's plan if known (``hil run`` passes its own); else the attached scenario planned with the
+        clock and duration of the folder's ``outcome.json`` (or the scenario's own).
 
     Raises
     ------
@@ -307,6 +327,7 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None) -> RunAnaly
     """
     from hil.logs.decode import dbc_for
     from hil.logs.readers import McapLogReader
+    from hil.run.outcome import read_outcome
 
     mcap, folder, summary = resolve_run(run)
     notes: list[str] = []
@@ -319,6 +340,8 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None) -> RunAnaly
         timing = {n: node_timing(n, list(run_log.timing(n))) for n in run_log.nodes}
         scen_text = run_log.scenario_text
         metadata = dict(run_log.metadata)
+        in_folder = mcap.name == "run.mcap"
+        counters = RunCounters.read(folder if in_folder else None, run_log)
         notes += reader.stats.notes(mcap)
     if len(table) == 0:
         raise LogError(f"{mcap}: no CAN frames in the log")
@@ -328,70 +351,46 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None) -> RunAnaly
     t_first = int(table.time_ns.min())
     duration_s = (int(table.time_ns.max()) - t_first) / 1e9
     scenario, why = _scenario(scen_text)
+    outcome = read_outcome(folder) if in_folder else None
+    if plan is None:
+        plan, why_plan = _plan_of(scenario, outcome)
+        why = why or why_plan
+    if plan is not None:
+        scenario = plan.scenario
     dt = scenario.dt_s if scenario is not None else None
-
-    # Period jitter: every cyclic DBC message on every segment it was seen on.
-    messages = []
-    for name, cols in decoded.messages.items():
-        msg = cols.decoder.message
-        if not msg.cycle_time:
-            continue
-        for code, seg in enumerate(table.segments):
-            rows = cols.rows[table.segment[cols.rows] == code]
-            if rows.size >= 3:
-                messages.append(period_jitter(np.sort(table.time_ns[rows]), msg.cycle_time / 1000.0,
-                                              message=name, segment=seg))
-    # Injected delay per direction.
-    delays = {}
-    for d, (src, dst, sender) in DIRECTIONS.items():
-        if src in table.segments and dst in table.segments:
-            ids = [c.decoder.frame_id for c in decoded.messages.values()
-                   if sender in (c.decoder.message.senders or ()) and not c.decoder.is_extended]
-            if ids:
-                delays[d] = match_delays(table, src, dst, ids, direction=d)
-    # Tracking and steering, from the senders' segments.
-    tracking = None
-    seg_p = "plant" if "plant" in table.segments else None
-    seg_e = "ecu" if "ecu" in table.segments else None
-    _, e_y = decoded.signal("TRACKING_STATE", "E_Y", seg_p)
-    _, step = decoded.signal("TRACKING_STATE", "STEP", seg_p)
-    t_cmd, steer = decoded.signal("STEERING_CMD", "DELTA_F", seg_e)
     if dt is None:
         ts = decoded.messages.get("TRACKING_STATE")
         dt = ts.decoder.message.cycle_time / 1000.0 if ts is not None and ts.decoder.message.cycle_time else 1e-3
-    steps = unwrap_step(step)
-    if e_y.size or steer.size:
-        e_y = np.asarray(e_y, dtype=float)
-        steer = np.asarray(steer, dtype=float)
-        tracking = TrackingStats(
-            max_abs_ey_m=float(np.max(np.abs(e_y))) if e_y.size else math.nan,
-            rms_ey_m=float(np.sqrt(np.mean(e_y ** 2))) if e_y.size else math.nan,
-            max_abs_steer_rad=float(np.max(np.abs(steer))) if steer.size else math.nan,
-            max_steer_rate_rad_s=float(np.max(np.abs(np.diff(steer))) / dt) if steer.size > 1 else math.nan,
-            steps=steps, e_y_m=e_y, steer_rad=steer, steer_t_s=(t_cmd - t_first) / 1e9,
-        )
+    delays = _delays(decoded, table)
+    tracking = _tracking(decoded, table, dt, t_first)
     sim = None
     if simulate:
-        if scenario is None:
+        sim, why = _simulate(plan, tracking, why)
+        if sim is None:
             notes.append(f"no offline comparison: {why}")
-        elif e_y.size == 0:
-            notes.append("no offline comparison: no TRACKING_STATE frames")
-        else:
-            sim, why = _simulate(scenario, steps, e_y)
-            if sim is None:
-                notes.append(f"no offline comparison: {why}")
-    # Fail-safe entries, from the nodes' heartbeats on their own segments.
-    failsafe = {}
-    for node, status, seg in (("ecu", "ECU_STATUS", "ecu"), ("plant", "PLANT_STATUS", "plant")):
-        _, state = decoded.signal(status, "NODE_STATE", seg if seg in table.segments else None)
-        if state.size:
-            s = np.asarray(state) == _FAILSAFE_STATE
-            failsafe[node] = int(np.count_nonzero(s[1:] & ~s[:-1]) + int(s[0]))
+    loss_models = {d: plan.gateway.loss(d).kind for d in DIRECTIONS} if plan is not None else None
+    gateway_ran = outcome is not None and "gateway" in outcome.processes
+    accounting = account_frames(decoded, db, counters, delays, loss_models=loss_models, gateway_ran=gateway_ran)
+    notes += accounting.notes
     probe = read_host_probe(metadata, summary)
     return RunAnalysis(
         path=mcap, run_dir=folder, run_info=run_info,
         scenario_name=scenario.name if scenario is not None else run_info.get("scenario", ""),
-        frames=frames, duration_s=duration_s, dt_s=dt, messages=messages, nodes=timing, delays=delays,
-        tracking=tracking, sim=sim, failsafe_events=failsafe, host_probe=probe, summary_json=summary,
-        notes=notes, decoded=decoded,
+        frames=frames, duration_s=duration_s, dt_s=dt, messages=_period_jitter(decoded, table), nodes=timing,
+        delays=delays, tracking=tracking, sim=sim, failsafe_events=_heartbeat_failsafes(decoded, table),
+        host_probe=probe, summary_json=summary, notes=notes, decoded=decoded, counters=counters,
+        loops=_loops(counters, timing), frames_accounting=accounting, plan=plan,
     )
+
+
+def _simulate(plan, tracking: TrackingStats | None, why: str) -> tuple[SimComparison | None, str]:
+    from hil.errors import HilError
+
+    if plan is None:
+        return None, why or "no scenario attached"
+    if tracking is None or tracking.e_y_m.size == 0:
+        return None, "no TRACKING_STATE frames"
+    try:
+        return offline_comparison(plan, tracking.steps, tracking.e_y_m)
+    except HilError as exc:
+        return None, f"offline simulation not possible: {str(exc).splitlines()[0][:160]}"

@@ -18,7 +18,7 @@ Budget file
 
 A bare number is an upper limit (``measured <= limit``); a table may give
 ``min``, ``max`` or both, inclusive. Metric names are those of
-:meth:`hil.logs.analysis.RunAnalysis.metrics` (docs/logs.md lists them); a
+:class:`hil.logs.metrics.RunMetrics` (docs/running.md lists them); a
 name with an unknown base is a mistake in the budget (a one-line
 :class:`~hil.errors.ConfigError` naming the closest metrics), a known name the
 run did not measure (e.g. no ``/timing`` channels) fails its check.
@@ -49,6 +49,7 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from hil.errors import ConfigError
+from hil.logs.metrics import metric_names
 
 __all__ = ["EXIT_PASS", "EXIT_FAIL", "EXIT_BAD_INPUT", "EXIT_NOT_JUDGED", "BASE_METRICS", "Limit", "Budget",
            "MetricCheck", "BudgetResult", "load_budget", "parse_budget", "check_budget", "junit_xml",
@@ -56,20 +57,9 @@ __all__ = ["EXIT_PASS", "EXIT_FAIL", "EXIT_BAD_INPUT", "EXIT_NOT_JUDGED", "BASE_
 
 EXIT_PASS, EXIT_FAIL, EXIT_BAD_INPUT, EXIT_NOT_JUDGED = 0, 1, 2, 3
 
-#: Metric names a budget may limit; ``NAME.QUALIFIER`` (a node, a direction, ``MESSAGE@segment``)
-#: is accepted for the names marked per-item in docs/logs.md.
-BASE_METRICS = (
-    "frames_total", "frames", "duration_s",
-    "period_jitter_p50_s", "period_jitter_p90_s", "period_jitter_p99_s", "period_jitter_p99_9_s",
-    "period_jitter_max_s", "late_frames", "cycles_missed",
-    "wake_latency_p50_s", "wake_latency_p90_s", "wake_latency_p99_s", "wake_latency_p99_9_s",
-    "wake_latency_max_s", "compute_max_s", "deadline_misses",
-    "delay_fwd_p50_s", "delay_fwd_p90_s", "delay_fwd_p99_s", "delay_fwd_p99_9_s", "delay_fwd_max_s",
-    "delay_fwd_mean_s", "delay_back_p50_s", "delay_back_p90_s", "delay_back_p99_s", "delay_back_p99_9_s",
-    "delay_back_max_s", "delay_back_mean_s", "frames_lost",
-    "max_abs_ey_m", "rms_ey_m", "max_abs_steer_rad", "max_steer_rate_rad_s",
-    "sim_max_abs_ey_m", "max_abs_ey_diff_sim_m", "rms_ey_diff_sim_m", "failsafe_events", "host_noise_p99_s",
-)
+#: Metric names a budget may limit: the fields of :class:`hil.logs.metrics.RunMetrics` (the one definition);
+#: ``NAME.QUALIFIER`` (a node, a direction, ``MESSAGE@segment``) is accepted for the names marked per-item there.
+BASE_METRICS = metric_names()
 
 
 @dataclass(frozen=True)

@@ -252,7 +252,7 @@ def _compose_message(rig: Rig, verdict: _Verdict) -> None:
 
 def _outcome(rig: Rig, verdict: _Verdict, stop_info: dict, probe_realtime: dict) -> RunOutcome:
     """The :class:`RunOutcome`: the logger killed turns an ``ok`` run into ``log_incomplete``."""
-    procs = {n: ProcessRecord(pid=c.pid, returncode=c.proc.returncode if c.exit_t_s is not None else None,
+    procs = {n: ProcessRecord(pid=c.pid, returncode=c.proc.returncode,
                               exited_by_itself_at_s=c.exit_t_s, final_returncode=stop_info.get(n),
                               killed=c.killed) for n, c in rig.children.items()}
     logger = rig.children.get("logger")

@@ -57,7 +57,7 @@ class ProcessRecord:
     pid
         Its process id.
     returncode
-        Status when the run ended (``None``: still running then).
+        Its exit status (``None``: it did not exit).
     exited_by_itself_at_s
         When it exited without being told to (s since START), ``None`` if it did not.
     final_returncode

@@ -98,6 +98,15 @@ class RunPlan:
         return self.fwd_delay_steps + self.back_delay_steps
 
     @property
+    def nominal_command_age_s(self) -> float:
+        """How old the command in force at a plant step is when the loop keeps its timing (s).
+
+        ``dt + fwd + back`` with the directions' nominal delays: one step of the zero-order hold plus the
+        round trip (what ``summary.json``'s ``command_age_s.nominal`` compares the measured ages with).
+        """
+        return self.dt_s + self.gateway.fwd.nominal_s + self.gateway.back.nominal_s
+
+    @property
     def startup_s(self) -> float:
         """The longer of the two nodes' startup timeouts (s): how long a run may take to get going."""
         return max(self.plant.startup_timeout_s, self.ecu.startup_timeout_s)
