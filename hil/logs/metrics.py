@@ -52,16 +52,18 @@ class RunMetrics:
     period_jitter_p99_s: float = _m("s", _JIT, _LOG, family="jitter")
     period_jitter_p99_9_s: float = _m("s", _JIT, _LOG, family="jitter")
     period_jitter_max_s: float = _m("s", _JIT, _LOG, family="jitter")
-    late_frames: float = _m("frames", "frames later than their cycle time, summed over those messages", _LOG,
-                            "`.<MESSAGE>@<segment>`")
-    cycles_missed: float = _m("cycles", "cycles without a frame, summed over those messages", _LOG)
+    late_frames: float = _m("frames", "frames after a gap longer than 1.5 cycle times, summed over those messages",
+                            _LOG, "`.<MESSAGE>@<segment>`")
+    cycles_missed: float = _m("cycles", "cycles a gap of m cycle times skipped (m − 1 each), summed over those "
+                              "messages", _LOG)
     wake_latency_p50_s: float = _m("s", _WAKE, _COUNTERS, "`.<node>` (p50, p99, max)", "wake")
     wake_latency_p90_s: float = _m("s", _WAKE, _COUNTERS, family="wake")
     wake_latency_p99_s: float = _m("s", _WAKE, _COUNTERS, family="wake")
     wake_latency_p99_9_s: float = _m("s", _WAKE, _COUNTERS, family="wake")
     wake_latency_max_s: float = _m("s", _WAKE, _COUNTERS, family="wake")
     compute_max_s: float = _m("s", "worst node's longest step (wake to end of step)", _COUNTERS)
-    deadline_misses: float = _m("cycles", "cycles that ended after the next release, summed over the nodes",
+    deadline_misses: float = _m("cycles", "cycles whose wake latency + compute time exceeded the period, summed "
+                                "over the nodes",
                                 _COUNTERS, "`.<node>`")
     delay_fwd_p50_s: float = _m("s", f"ECU → plant: {_DELAY}", _LOG, family="delay_fwd")
     delay_fwd_p90_s: float = _m("s", f"ECU → plant: {_DELAY}", _LOG, family="delay_fwd")

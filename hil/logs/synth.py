@@ -37,7 +37,7 @@ from hil.errors import ConfigError
 
 __all__ = ["SyntheticRun", "simulate_realtime_run", "lockstep_run_mcap"]
 
-_REL, _PLANT, _ECU = 0, 1, 2
+_REL, _PLANT, _ECU, _INJECT = 0, 1, 2, 3
 
 
 @dataclass
@@ -60,6 +60,12 @@ class SyntheticRun:
         Frames written per segment.
     e_y_m : ndarray
         The plant's true ``e_y`` per step.
+    omitted : dict
+        Frames not written per segment (``omit_from_log``).
+    plant, ecu : NodeStats
+        The nodes' counters at the end.
+    held_at_end : int
+        Frames the gateway still held at the end (a dead gateway's included).
     """
 
     path: Path
@@ -73,6 +79,10 @@ class SyntheticRun:
     ecu_send_ns: np.ndarray
     frames: dict = field(default_factory=dict)
     e_y_m: np.ndarray | None = None
+    omitted: dict = field(default_factory=dict)
+    plant: object = None
+    ecu: object = None
+    held_at_end: int = 0
 
 
 def _copy(msg: can.Message, t_s: float) -> can.Message:
@@ -84,7 +94,8 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
                           duration_s: float | None = None, gateway=None, seed: int = 0, t0_s: float = 1000.0,
                           plant_wake_max_s: float = 0.0, ecu_wake_max_s: float = 0.0, ecu_phase_s: float = 0.0005,
                           compute_s: float = 20e-6, timing_batch: int = 100, host_probe: dict | None = None,
-                          run_info: dict | None = None) -> SyntheticRun:
+                          run_info: dict | None = None, inject=(), omit_from_log=None,
+                          gateway_dies_at_s: float | None = None, counters: bool = False) -> SyntheticRun:
     """Simulate a real-time run of a scenario and log it (see the module docstring).
 
     Parameters
@@ -113,6 +124,17 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
         A ``hil.host_probe`` metadata record to write.
     run_info : dict, optional
         Extra ``hil.run`` metadata.
+    inject : iterable of (t_s, segment, can.Message)
+        Frames a foreign sender puts on a segment at run time ``t_s``: logged there, received by the
+        segment's node and by the gateway (which forwards them like any frame).
+    omit_from_log : callable, optional
+        ``omit_from_log(segment, msg, t_s) -> bool``: frames the logger drops (not written; counted in
+        :attr:`SyntheticRun.omitted`).
+    gateway_dies_at_s : float, optional
+        From this run time on the gateway receives and releases nothing (what it holds is never
+        released) and leaves no counters, as a killed process.
+    counters : bool
+        Write the nodes' exit statistics beside the MCAP (``nodes/<node>.json``), as ``hil run``'s processes do.
     """
     from hil.can.codec import load_dbc
     from hil.rt.hostprobe import HOST_PROBE_METADATA
@@ -162,7 +184,12 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
         seq += 1
         heapq.heappush(heap, (int(ecu_t[k]), _ECU, seq, k))
         seq += 1
+    for t_inj, segment, msg in sorted(inject, key=lambda x: x[0]):
+        heapq.heappush(heap, (round(t_inj * 1e9), _INJECT, seq, (segment, msg)))
+        seq += 1
     release_pending = None
+    dead_ns = None if gateway_dies_at_s is None else round(gateway_dies_at_s * 1e9)
+    omitted = {"ecu": 0, "plant": 0}
     plant.start()
     ecu.start()
 
@@ -171,18 +198,26 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
         t_s = t0_s + t_ns / 1e9
         for m in msgs:
             c = _copy(m, t_s)
-            writer.write_frame(segment, c)
-            counts[segment] += 1
+            if omit_from_log is not None and omit_from_log(segment, c, t_ns / 1e9):
+                omitted[segment] += 1
+            else:
+                writer.write_frame(segment, c)
+                counts[segment] += 1
             out_msgs.append(c)
         return out_msgs
+
+    def to_gateway(msgs, direction: str, t_ns: int) -> None:
+        if dead_ns is None or t_ns < dead_ns:
+            for m in msgs:
+                gw.on_frame(m, direction, t_ns / 1e9)
 
     try:
         while heap:
             t_ns, kind, _, arg = heapq.heappop(heap)
             now_s = t_ns / 1e9
             if kind == _REL:
-                if release_pending != arg:
-                    continue  # superseded by an earlier release
+                if release_pending != arg or (dead_ns is not None and t_ns >= dead_ns):
+                    continue  # superseded by an earlier release, or the gateway is dead
                 release_pending = None
                 for direction, msg in gw.due(arg):
                     seg = seg_of[direction]
@@ -191,12 +226,14 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
             elif kind == _PLANT:
                 sent = log("plant", plant.step(arg, now_s), t_ns)
                 e_y[arg] = plant.x[3]
-                for m in sent:
-                    gw.on_frame(m, "back", now_s)
+                to_gateway(sent, "back", t_ns)
+            elif kind == _ECU:
+                to_gateway(log("ecu", ecu.step(arg, now_s), t_ns), "fwd", t_ns)
             else:
-                sent = log("ecu", ecu.step(arg, now_s), t_ns)
-                for m in sent:
-                    gw.on_frame(m, "fwd", now_s)
+                segment, msg = arg
+                (c,) = log(segment, [msg], t_ns)
+                {"plant": plant, "ecu": ecu}[segment].on_frame(c, now_s)
+                to_gateway([c], "back" if segment == "plant" else "fwd", t_ns)
             nxt = gw.next_release_s()
             if nxt is not None and nxt != release_pending:
                 release_pending = nxt
@@ -215,8 +252,24 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
                 writer.write_timing(node, batches)
     finally:
         writer.finish()
+    if counters:
+        _write_counters(Path(out).parent / "nodes", plant, ecu, None if dead_ns is not None else gw)
     return SyntheticRun(path=Path(out), n_steps=n_steps, dt_s=dt, t0_s=t0_s, gateway=gw.stats, plant_wake_ns=w_p,
-                        ecu_wake_ns=w_e, plant_send_ns=plant_t, ecu_send_ns=ecu_t, frames=counts, e_y_m=e_y)
+                        ecu_wake_ns=w_e, plant_send_ns=plant_t, ecu_send_ns=ecu_t, frames=counts, e_y_m=e_y,
+                        omitted=omitted, plant=plant.stats, ecu=ecu.stats, held_at_end=gw.pending())
+
+
+def _write_counters(folder: Path, plant, ecu, gateway) -> None:
+    """``nodes/<node>.json`` as the processes write them (a dead gateway writes none)."""
+    from hil.run.hygiene import write_stats
+    from hil.run.process_gateway import held_at_exit
+
+    write_stats(folder / "plant.json", {"node": "plant", "exit_reason": "done", "stats": plant.stats})
+    write_stats(folder / "ecu.json", {"node": "ecu", "exit_reason": "done", "stats": ecu.stats})
+    if gateway is not None:
+        write_stats(folder / "gateway.json", {"node": "gateway", "exit_reason": "signal",
+                                              "gateway": gateway.stats.summary(),
+                                              "frames_lost": gateway.stats.frames_lost, **held_at_exit(gateway)})
 
 
 def lockstep_run_mcap(scenario_file: str | os.PathLike, out: str | os.PathLike, *, n_steps: int | None = None,
