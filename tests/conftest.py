@@ -65,6 +65,10 @@ def assert_hil_check_agrees_with_summary(run_dir: Path) -> None:
     budget = work / "budget.toml"
     budget.write_text("[limits]\nframes_total = { min = 0 }\n", encoding="utf-8")
     code = main(["check", str(run_dir), "--budget", str(budget), "--metrics-out", str(work / "metrics.json")])
+    if not summary["metrics"]:  # a log nothing could be read from: hil check says so too (bad input)
+        assert code == 2, f"hil check {run_dir} exited {code}, but summary.json has no metrics"
+        CHECKED_RUNS.append(run_dir)
+        return
     assert code in (0, 1, 3), f"hil check {run_dir} exited {code}"
     checked = json.loads((work / "metrics.json").read_text(encoding="utf-8"))
     stated = summary["metrics"]

@@ -523,3 +523,97 @@ def test_a_killed_orchestrator_takes_its_processes_with_it(tmp_path):
     p.kill()
     p.wait(30)
     _assert_no_strays(pids, str(out))  # the nodes get SIGTERM from the kernel, broker and logger follow
+
+
+# -- honest run ends -------------------------------------------------------------------------------------------
+
+
+def test_run_name_is_a_plain_name_never_a_path(tmp_path):
+    # --name ../victim must not touch anything outside --out: refused before any process starts.
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "summary.json").write_text("keep me")
+    out = tmp_path / "runs"
+    for name in ("../victim", "a/b", "..", "."):
+        r = subprocess.run([sys.executable, "-m", "hil.cli.main", "run", str(SMOKE), "--out", str(out), "--name", name,
+                            "--no-progress"], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "plain folder name" in r.stderr, r.stderr
+    assert (victim / "summary.json").read_text() == "keep me"
+
+
+def test_the_run_folder_cleanup_refuses_anything_outside_out(tmp_path):
+    from hil.errors import ConfigError
+    from hil.run.options import prepare_run_dir
+
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "run.mcap").write_text("keep me")
+    out = tmp_path / "runs"
+    out.mkdir()
+    (out / "link").symlink_to(outside, target_is_directory=True)
+    with pytest.raises(ConfigError, match="does not lie inside"):
+        prepare_run_dir(out, "link")
+    with pytest.raises(ConfigError, match="plain folder name"):
+        prepare_run_dir(out, "../outside")
+    assert (outside / "run.mcap").read_text() == "keep me"
+    (out / "ok").mkdir()
+    (out / "ok" / "run.mcap").write_text("old")
+    (out / "ok" / "mine.txt").write_text("not a run file")
+    assert prepare_run_dir(out, "ok") == out / "ok"
+    assert not (out / "ok" / "run.mcap").exists() and (out / "ok" / "mine.txt").exists()
+
+
+def test_a_child_is_waited_for_while_it_works_and_killed_when_it_does_not(tmp_path):
+    # The logger's stop: after SIGINT, wait as long as it makes progress (here: a file it keeps
+    # writing for ~1.5 s), kill it only after `while_busy_s` without progress.
+    from hil.run.children import Child
+
+    busy = ("import signal, time, pathlib; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+            "p = pathlib.Path(r'%s'); t = time.monotonic()\n"
+            "while time.monotonic() - t < 30:\n"
+            "    time.sleep(0.05); p.write_text(p.read_text() + 'x') if p.exists() else p.write_text('x')\n"
+            "    if len(p.read_text()) > 30: break\n")
+    grow = tmp_path / "grow.txt"
+    c = Child("logger", [sys.executable, "-c", busy % grow], log_path=tmp_path / "a.log", env=dict(os.environ))
+    time.sleep(0.3)
+    assert c.stop(int_s=20.0, while_busy_s=0.5, watch=grow) == 0 and not c.killed
+    stuck = "import signal, time; [signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)]; time.sleep(60)"
+    c = Child("logger", [sys.executable, "-c", stuck], log_path=tmp_path / "b.log", env=dict(os.environ))
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    assert c.stop(int_s=20.0, term_s=0.5, while_busy_s=0.5) == -signal.SIGKILL and c.killed
+    assert time.monotonic() - t0 < 10
+
+
+@pytest.mark.rig
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGQUIT], ids=lambda s: s.name)
+def test_sighup_and_sigquit_stop_the_run_like_sigterm_with_a_summary(tmp_path, sig):
+    code, stdout, stderr, run_dir, s = hil_run(tmp_path, SMOKE, "--no-plots", name="sig", kill=("hil run", 1.0, sig))
+    assert code == 130, stderr
+    assert s is not None and s["status"] == "interrupted" and s["log_complete"]
+    assert {n: p["final_returncode"] for n, p in s["processes"].items()} == {"logger": 0, "gateway": 0, "plant": 0,
+                                                                            "ecu": 0}
+
+
+@pytest.mark.rig
+def test_a_killed_broker_ends_the_run_with_one_line_and_a_summary(tmp_path):
+    code, stdout, stderr, run_dir, s = hil_run(tmp_path, SMOKE, "--no-plots", name="broker",
+                                               kill=("bus broker", 1.5, signal.SIGKILL))
+    assert code == 1
+    assert "Traceback" not in stderr
+    assert re.match(r"hil run: the bus broker exited at t=\d+\.\d s", stderr.strip().splitlines()[-1]), stderr
+    assert s is not None and s["status"] == "crashed"
+
+
+@pytest.mark.rig
+def test_a_logger_that_cannot_finish_makes_the_run_not_ok(tmp_path):
+    # A stopped logger (SIGSTOP) neither finishes on SIGINT nor makes progress: after its idle time it
+    # is killed, the end of the log is missing, and the run says so (status log_incomplete, exit 1).
+    code, stdout, stderr, run_dir, s = hil_run(tmp_path, SMOKE, "--no-plots", name="logger",
+                                               kill=("logger", 1.0, signal.SIGSTOP))
+    assert code == 1, stderr
+    assert "the logger did not finish its file" in stderr.strip().splitlines()[-1]
+    outcome = json.loads((run_dir / "outcome.json").read_text())
+    assert outcome["status"] == "log_incomplete" and outcome["log_complete"] is False
+    assert outcome["processes"]["logger"]["killed"] is True
+    assert s is not None and s["status"] == "log_incomplete"
