@@ -7,7 +7,8 @@ from hil.can.codec import E2EEncoder, decode_payload, load_dbc
 from hil.errors import SimulationError
 from hil.scenario import DelaySpec, GatewayConfig, LossSpec
 from hil.rig.gateway import Gateway
-from hil.rig.lockstep import LockstepGateway, dbc_quantizer, quantization_bound_m, run_lockstep
+from hil.rig.lockstep import LockstepGateway, dbc_quantizer, run_lockstep
+from hil.rig.quantization import quantization_bound_m
 from hil.scenario import parse_scenario
 from hil.sim.closed_loop import simulate
 from hil.sim.scenario_run import run_spec

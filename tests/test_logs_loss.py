@@ -55,8 +55,8 @@ def test_a_clean_run_loses_nothing_and_its_parts_sum_to_it(tmp_path, scenario_to
 
 
 def test_the_loss_model_s_drops_are_counted_as_intended_and_nothing_else(tmp_path, scenario_toml):
-    syn, folder = _run(tmp_path, scenario_toml, tables='[gateway]\nseed = 3\nback_loss = { kind = "bernoulli", p = 0.05 }\n',
-                       counters=True)
+    tables = '[gateway]\nseed = 3\nback_loss = { kind = "bernoulli", p = 0.05 }\n'
+    syn, folder = _run(tmp_path, scenario_toml, tables=tables, counters=True)
     m = analyse_run(folder, simulate=False).metrics()
     assert syn.gateway.back.lost > 0
     assert m["frames_dropped_by_gateway.back"] == syn.gateway.back.lost

@@ -30,7 +30,8 @@ from hil.can.codec import E2EEncoder, load_dbc
 from hil.errors import RigProcessError, SimulationError
 from hil.logs.analysis import unwrap_step
 from hil.rig import EcuNode, Gateway, LockstepGateway, PlantNode
-from hil.rig.lockstep import dbc_quantizer, quantization_bound_m
+from hil.rig.lockstep import dbc_quantizer
+from hil.rig.quantization import quantization_bound_m
 from hil.run.process_lockstep import run_gateway_lockstep, run_node_lockstep
 from hil.run.hygiene import ECU_PHASE, RealtimeOptions, aligned_start_s
 from hil.run.process import run_node_realtime
@@ -577,7 +578,8 @@ def test_a_child_is_waited_for_while_it_works_and_killed_when_it_does_not(tmp_pa
     c = Child("logger", [sys.executable, "-c", busy % grow], log_path=tmp_path / "a.log", env=dict(os.environ))
     time.sleep(0.3)
     assert c.stop(int_s=20.0, while_busy_s=0.5, watch=grow) == 0 and not c.killed
-    stuck = "import signal, time; [signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)]; time.sleep(60)"
+    stuck = ("import signal, time; [signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)]; "
+             "time.sleep(60)")
     c = Child("logger", [sys.executable, "-c", stuck], log_path=tmp_path / "b.log", env=dict(os.environ))
     time.sleep(0.3)
     t0 = time.monotonic()

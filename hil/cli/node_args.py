@@ -1,4 +1,4 @@
-"""The options every node shell takes (``hil plant``, ``hil ecu``, ``hil gateway``), parsed into :class:`NodeProcessOptions`.
+"""The options every node shell takes (``hil plant``, ``hil ecu``, ``hil gateway``), as a ``NodeProcessOptions``.
 
 The shells are argparse only; what a node process does is
 :mod:`hil.run.node_process`.

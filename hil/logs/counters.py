@@ -64,7 +64,7 @@ def read_node_stats(run_dir) -> dict[str, dict | None]:
 
 
 def logger_drops(run_log) -> tuple[dict[str, int] | None, str]:
-    """Frames the logger dropped per segment, from a :class:`~hil.mcaplog.reader.RunLog`; ``(None, note)`` if unrecorded.
+    """Frames the logger dropped per segment, from a :class:`~hil.mcaplog.reader.RunLog` (``(None, note)``: unrecorded).
 
     The ``hil.summary`` record (written when the logger finishes) wins; a log
     cut short has only the logger's last ``/hil/logger`` status (its counts at

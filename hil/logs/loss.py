@@ -73,7 +73,7 @@ class FrameAccounting:
         return float(sum(v for v in vals if math.isfinite(v))) if vals else 0.0
 
     def lost_in(self, direction: str) -> float:
-        """Frames of ``direction`` that did not arrive (loss model, bus, unknown; the logger's drops are per segment)."""
+        """Frames of ``direction`` that did not arrive (loss model, bus, unknown; logger drops are per segment)."""
         parts = (self.dropped_by_gateway.get(direction, 0), self.lost_on_bus.get(direction, 0),
                  self.unknown.get(direction, 0))
         return float(sum(float(p) for p in parts if math.isfinite(float(p))))
@@ -142,7 +142,7 @@ def _own_segment_gaps(decoded) -> dict[str, dict[str, int]]:
 
 
 def _arrived_from_gateway(decoded, db, direction: str) -> int:
-    """Frames on ``direction``'s far segment that came through the gateway (neither the far node's nor infrastructure)."""
+    """Frames on ``direction``'s far segment that came through the gateway (not the far node's, not infrastructure)."""
     table = decoded.table
     _src, dst, _sender = DIRECTIONS[direction]
     code = table.segment_code(dst)

@@ -34,7 +34,8 @@ def _m(unit: str, definition: str, source: str, items: str = "", family: str = "
 #: Bases that exist only per item (``frames.<segment>``).
 ITEM_ONLY = {"frames": ("frames", "frames logged on one segment", _LOG, "`.<segment>`")}
 
-_JIT = "worst, over the cyclic messages on their sender's segment, of \\|gap − cycle time\\| of the logged receive times"
+_JIT = ("worst, over the cyclic messages on their sender's segment, of \\|gap − cycle time\\| of the logged "
+        "receive times")
 _WAKE = ("worst node's loop wake latency (release to wake), every cycle: the node's exit statistics, "
          "else its `/timing` channel")
 _DELAY = "receive time on the far segment − on the near one of the same frame (frames matched across the segments)"
@@ -150,7 +151,7 @@ def metrics_table() -> str:
 
 
 def tracking_metrics(e_y_m, steer_rad, dt_s: float) -> dict[str, float]:
-    """``max_abs_ey_m``, ``rms_ey_m`` of a per-step ``e_y`` trace and ``max_abs_steer_rad``, ``max_steer_rate_rad_s``."""
+    """``max_abs_ey_m``, ``rms_ey_m`` of a per-step ``e_y`` trace; ``max_abs_steer_rad``, ``max_steer_rate_rad_s``."""
     import numpy as np
 
     e_y = np.asarray(e_y_m, dtype=float)

@@ -19,6 +19,8 @@ gateway
     :class:`Gateway`: per-direction delay/loss, per-ID order, applied-delay records.
 lockstep
     :func:`run_lockstep` and the protocol's gateway half (:class:`LockstepGateway`).
+quantization
+    :func:`quantization_bound_m`: how far the bus's DBC quantization can move a run.
 
 The process side that drives them (buses, clocks, signals, the orchestrator) is
 :mod:`hil.run`, one floor up.
@@ -28,7 +30,8 @@ See docs/rig.md and docs/running.md.
 
 from hil.rig.ecu import EcuNode, EcuStats
 from hil.rig.gateway import Gateway, GatewayStats
-from hil.rig.lockstep import LockstepGateway, LockstepResult, dbc_quantizer, quantization_bound_m, run_lockstep
+from hil.rig.lockstep import LockstepGateway, LockstepResult, dbc_quantizer, run_lockstep
+from hil.rig.quantization import quantization_bound_m
 from hil.rig.node import NodeStats
 from hil.rig.plant import PlantNode, PlantStats
 

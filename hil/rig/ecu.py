@@ -44,7 +44,7 @@ from hil.control.registry import controller_info
 from hil.errors import ConfigError
 from hil.rig.node import NodeStats, RigNode
 from hil.scenario.nodes import EcuConfig
-from hil.scenario.plan import run_steps
+from hil.scenario.plan import natural_duration_s, run_steps
 
 __all__ = ["EcuNode", "EcuStats"]
 
@@ -128,7 +128,10 @@ class EcuNode(RigNode):
             batch_shape=(),
         )
         dt = controller_config.dt_s
-        n = run_steps(path.length_m / self.speed_mps + settle_s, dt) if n_steps is None else int(n_steps)
+        if n_steps is None:
+            n = run_steps(natural_duration_s(path.length_m, self.speed_mps, settle_s), dt)
+        else:
+            n = int(n_steps)
         # The curvature table exactly as the simulator computes it: rho(V * (k * dt)).
         self._rho_list = np.asarray(path.curvature_at(self.speed_mps * (np.arange(n + 1) * dt))).tolist()
         measured = curvature_source == "measured"

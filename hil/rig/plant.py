@@ -60,7 +60,7 @@ from hil.control.limits import SteeringLimits
 from hil.model import TABLE1, PathTrackingModel, VehicleParams
 from hil.scenario.nodes import PlantConfig
 from hil.rig.node import NodeStats, RigNode
-from hil.scenario.plan import run_steps
+from hil.scenario.plan import natural_duration_s, run_steps
 
 __all__ = ["PlantNode", "PlantStats"]
 
@@ -140,7 +140,10 @@ class PlantNode(RigNode):
         self.model = PathTrackingModel.at_speed(speed_mps, params).discretize(dt_s)
         self.speed_mps = self.model.continuous.speed_mps
         self.preview_distance_m = self.model.continuous.preview_distance_m
-        self.n_steps = run_steps(path.length_m / self.speed_mps + settle_s, dt_s) if n_steps is None else int(n_steps)
+        if n_steps is None:
+            self.n_steps = run_steps(natural_duration_s(path.length_m, self.speed_mps, settle_s), dt_s)
+        else:
+            self.n_steps = int(n_steps)
         # The curvature table exactly as the simulator computes it: rho(V * (k * dt)).
         self._rho_table = np.asarray(path.curvature_at(self.speed_mps * (np.arange(self.n_steps + 1) * dt_s)))
         self._rho_list = self._rho_table.tolist()

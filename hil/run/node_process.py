@@ -1,4 +1,4 @@
-"""The body of a node process (``hil plant``, ``hil ecu``, ``hil gateway``): plan, build the node, open its buses, drive it.
+"""The body of a node process (``hil plant``, ``hil ecu``, ``hil gateway``): plan, build, open the buses, drive.
 
 The command-line shells (:mod:`hil.cli.plant`, :mod:`hil.cli.ecu`,
 :mod:`hil.cli.gateway`) turn their arguments into a :class:`NodeProcessOptions`

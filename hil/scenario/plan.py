@@ -28,10 +28,15 @@ from hil.scenario.gateway import DIRECTIONS, GatewayConfig
 from hil.scenario.nodes import CLOCKS, MAX_DURATION_S, EcuConfig, PlantConfig, RigConfig
 from hil.scenario.spec import Scenario
 
-__all__ = ["RunPlan", "plan_run", "run_steps", "timing_warnings", "MAX_STEPS"]
+__all__ = ["RunPlan", "plan_run", "run_steps", "natural_duration_s", "timing_warnings", "MAX_STEPS"]
 
 #: Most steps a run may have: bounds what a typo (a tiny speed, a huge rate) asks the processes to allocate.
 MAX_STEPS = 10_000_000
+
+
+def natural_duration_s(path_length_m: float, speed_mps: float, settle_s: float) -> float:
+    """A run's length without ``[rig].duration_s`` or ``--duration``: the path at speed, then ``settle_s`` (s)."""
+    return path_length_m / speed_mps + settle_s
 
 
 def run_steps(duration_s: float, dt_s: float) -> int:
@@ -166,7 +171,8 @@ def plan_run(scenario: Scenario, *, clock: str | None = None, duration_s: float 
     if duration_s is not None and not (isinstance(duration_s, (int, float)) and 0 < duration_s <= MAX_DURATION_S):
         raise ConfigError(f"duration must be > 0 and <= {MAX_DURATION_S:g} s, got {duration_s!r}")
     path = scenario.build_path() if path is None else path
-    duration = duration_s or scenario.rig.duration_s or path.length_m / scenario.speed_mps + scenario.settle_s
+    duration = (duration_s or scenario.rig.duration_s
+                or natural_duration_s(path.length_m, scenario.speed_mps, scenario.settle_s))
     if not duration <= MAX_DURATION_S:
         raise ConfigError(f"{where}: the run would last {duration:.4g} s (path {path.length_m:.4g} m at "
                           f"{scenario.speed_mps:g} m/s); at most {MAX_DURATION_S:g} s")
