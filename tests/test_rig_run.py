@@ -619,3 +619,18 @@ def test_a_logger_that_cannot_finish_makes_the_run_not_ok(tmp_path):
     assert outcome["status"] == "log_incomplete" and outcome["log_complete"] is False
     assert outcome["processes"]["logger"]["killed"] is True
     assert s is not None and s["status"] == "log_incomplete"
+
+
+@pytest.mark.rig
+def test_the_pytest_plugin_s_rig_mode_reads_the_metrics_hil_run_writes(tmp_path):
+    # hil_run(..., mode="rig") runs the orchestrator and then summary.json as hil run does; its metrics are
+    # the summary's, and they equal what hil check measures on the same folder.
+    from hil.pytest_plugin import assert_budget, run_scenario
+
+    run = run_scenario(SMOKE, mode="rig", clock="lockstep", out_dir=tmp_path / "runs")
+    s = json.loads((run.path.parent / "summary.json").read_text())
+    assert run.mode == "rig" and s["status"] == "ok"
+    assert {k: (None if math.isnan(v) else v) for k, v in run.metrics.items()} == s["metrics"]
+    assert run.metrics["steps_logged"] == s["n_steps"] and run.metrics["frames_lost"] == 0
+    assert_budget(run, {"limits": {"frames_lost": 0, "max_abs_ey_diff_sim_m": 1e-3}})
+    assert_hil_check_agrees_with_summary(run.path.parent)

@@ -139,7 +139,7 @@ class RunCounters:
         return self.node("gateway").get("gateway")
 
     def held_at_gateway_exit(self, direction: str) -> int | None:
-        """Frames of ``direction`` the gateway still held when it stopped (None if unknown)."""
+        """Frames of ``direction`` the gateway held past their release when it stopped (None if unknown)."""
         by_dir = self.node("gateway").get("pending_at_exit_by_direction")
         if isinstance(by_dir, dict) and direction in by_dir:
             return int(by_dir[direction])

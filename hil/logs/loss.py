@@ -27,7 +27,9 @@ ECU); the logger is on both segments. :class:`FrameAccounting` separates:
     Frames the logger received but could not write (its own counters; 0 with a note where the log records none).
 ``unknown[d]``
     Frames a process ended or died holding, whose fate no counter tells: the
-    frames the gateway still held when it stopped; or, when the gateway died
+    frames the gateway still held past their release time when it stopped
+    (those not yet due -- a lockstep run's last steps -- are in flight, not
+    lost); or, when the gateway died
     without its counters, every frame of ``d`` that entered it by the log and
     never reached the far segment (loss-model drops included, as they cannot
     be told apart). For a log alone (no run folder) frames still within the

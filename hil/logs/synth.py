@@ -211,9 +211,11 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
             for m in msgs:
                 gw.on_frame(m, direction, t_ns / 1e9)
 
+    end_s = 0.0
     try:
         while heap:
             t_ns, kind, _, arg = heapq.heappop(heap)
+            end_s = t_ns / 1e9
             now_s = t_ns / 1e9
             if kind == _REL:
                 if release_pending != arg or (dead_ns is not None and t_ns >= dead_ns):
@@ -253,13 +255,13 @@ def simulate_realtime_run(scenario_file: str | os.PathLike, out: str | os.PathLi
     finally:
         writer.finish()
     if counters:
-        _write_counters(Path(out).parent / "nodes", plant, ecu, None if dead_ns is not None else gw)
+        _write_counters(Path(out).parent / "nodes", plant, ecu, None if dead_ns is not None else gw, end_s)
     return SyntheticRun(path=Path(out), n_steps=n_steps, dt_s=dt, t0_s=t0_s, gateway=gw.stats, plant_wake_ns=w_p,
                         ecu_wake_ns=w_e, plant_send_ns=plant_t, ecu_send_ns=ecu_t, frames=counts, e_y_m=e_y,
                         omitted=omitted, plant=plant.stats, ecu=ecu.stats, held_at_end=gw.pending())
 
 
-def _write_counters(folder: Path, plant, ecu, gateway) -> None:
+def _write_counters(folder: Path, plant, ecu, gateway, end_s: float) -> None:
     """``nodes/<node>.json`` as the processes write them (a dead gateway writes none)."""
     from hil.run.hygiene import write_stats
     from hil.run.process_gateway import held_at_exit
@@ -269,7 +271,8 @@ def _write_counters(folder: Path, plant, ecu, gateway) -> None:
     if gateway is not None:
         write_stats(folder / "gateway.json", {"node": "gateway", "exit_reason": "signal",
                                               "gateway": gateway.stats.summary(),
-                                              "frames_lost": gateway.stats.frames_lost, **held_at_exit(gateway)})
+                                              "frames_lost": gateway.stats.frames_lost,
+                                              **held_at_exit(gateway, end_s)})
 
 
 def lockstep_run_mcap(scenario_file: str | os.PathLike, out: str | os.PathLike, *, n_steps: int | None = None,

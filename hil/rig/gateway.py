@@ -300,9 +300,13 @@ class Gateway:
         heads = [self._dir(n).heap[0][0] for n in names if self._dir(n).heap]
         return self._seconds(min(heads)) if heads else None
 
-    def pending(self, direction: str | None = None) -> int:
-        """Frames waiting for release."""
-        return sum(len(self._dir(n).heap) for n in (DIRECTIONS if direction is None else (direction,)))
+    def pending(self, direction: str | None = None, *, due_by_s: float | None = None) -> int:
+        """Frames waiting for release; with ``due_by_s``, only those whose release time is at or before it."""
+        names = DIRECTIONS if direction is None else (direction,)
+        if due_by_s is None:
+            return sum(len(self._dir(n).heap) for n in names)
+        by = self._key(due_by_s)
+        return sum(sum(1 for entry in self._dir(n).heap if entry[0] <= by) for n in names)
 
     # -- frames of its own ----------------------------------------------------------------
     def sync_frame(self, direction: str, k: int) -> can.Message:

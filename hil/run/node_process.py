@@ -152,7 +152,8 @@ def run_gateway_process(options: NodeProcessOptions) -> int:
                                                           on_ready=ready)
     except BaseException as exc:
         result.update(error=str(exc) or type(exc).__name__, gateway=gateway.stats.summary(),
-                      frames_lost=gateway.stats.frames_lost, **process_gateway.held_at_exit(gateway))
+                      frames_lost=gateway.stats.frames_lost,
+                      **process_gateway.held_at_exit(gateway, None if gateway.step_s is None else 0.0))
         raise
     finally:
         hygiene.write_stats(options.stats_out, result)

@@ -35,10 +35,17 @@ GATEWAY_TICK_S = 1e-3
 _NS = 1_000_000_000
 
 
-def held_at_exit(gateway) -> dict:
-    """The frames a gateway still holds (never released): in all and per direction, for its exit statistics."""
-    return {"pending_at_exit": gateway.pending(),
-            "pending_at_exit_by_direction": {d: gateway.pending(d) for d in ("fwd", "back")}}
+def held_at_exit(gateway, now_s: float | None = None) -> dict:
+    """What a gateway still holds when it stops, for its exit statistics.
+
+    ``pending_at_exit``: every frame still queued; ``pending_at_exit_by_direction``: those already due at
+    ``now_s`` (the time it stopped; default now) -- held past their release, never delivered: lost;
+    ``in_flight_at_exit_by_direction``: those not due yet (the run ended before their release).
+    """
+    now_s = time.monotonic_ns() / _NS if now_s is None else now_s
+    due = {d: gateway.pending(d, due_by_s=now_s) for d in ("fwd", "back")}
+    return {"pending_at_exit": gateway.pending(), "pending_at_exit_by_direction": due,
+            "in_flight_at_exit_by_direction": {d: gateway.pending(d) - due[d] for d in ("fwd", "back")}}
 
 
 class _Bridge:

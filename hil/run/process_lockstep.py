@@ -152,4 +152,5 @@ def run_gateway_lockstep(
         reason = "signal"
     stats = gw.stats
     return {"node": "gateway", "clock": "lockstep", "exit_reason": reason, "steps": k, "n_steps": n_steps,
-            "gateway": stats.summary(), "frames_lost": stats.frames_lost, **held_at_exit(gw)}
+            "gateway": stats.summary(), "frames_lost": stats.frames_lost,
+            **held_at_exit(gw, max(0, k - 1) * bridge.dt_s)}
