@@ -12,7 +12,7 @@ import pytest
 from hil.logs.analysis import analyse_run
 from hil.logs.applied import applied_delays, compare_applied
 from hil.logs.synth import simulate_realtime_run
-from hil.rig.summary import rig_trace
+from hil.logs.analysis import rig_trace
 from hil.scenario import DelaySpec, GatewayConfig, load_scenario, plan_run
 
 SCENARIO = "rig/scenarios/smoke.toml"

@@ -44,7 +44,7 @@ from hil.logs.offline import SimComparison, offline_comparison
 from hil.rt.hostprobe import HostProbe, read_host_probe
 
 __all__ = ["SENDER_SEGMENT", "DIRECTIONS", "TrackingStats", "SimComparison", "RunAnalysis", "resolve_run",
-           "analyse_run", "unwrap_step", "per_step"]
+           "analyse_run", "unwrap_step", "per_step", "rig_trace"]
 
 _FAILSAFE_STATE = 3  # NodeState.FAILSAFE
 
@@ -67,6 +67,15 @@ def per_step(steps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndar
     keep = steps >= 0
     uniq, first = np.unique(steps[keep], return_index=True)
     return uniq, values[keep][first]
+
+
+def rig_trace(analysis, n_steps: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, e_y_m)``: the per-step ``E_Y`` of a :class:`RunAnalysis`, the steps below ``n_steps``."""
+    tr = analysis.tracking
+    if tr is None or tr.e_y_m.size == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    keep = tr.steps < n_steps if n_steps is not None else np.ones(tr.steps.size, dtype=bool)
+    return tr.steps[keep], tr.e_y_m[keep]
 
 
 @dataclass

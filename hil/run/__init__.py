@@ -2,18 +2,31 @@
 
 Nothing here is imported at package import (``hil --help`` stays fast); import the modules.
 
+A run leaves raw artifacts (``run.mcap``, ``nodes/<node>.json``,
+``host_probe.json``, ``outcome.json``) and returns a typed
+:class:`~hil.run.outcome.RunOutcome`; nothing here imports :mod:`hil.logs`
+(the floor above): ``summary.json`` and the report are made there.
+
 Modules
 -------
 orchestrator
-    What ``hil run`` does: broker, processes, readiness, START/STOP, supervision, shutdown.
-process
-    The real-time driving loops of a node process (plant, ECU, gateway), stop handling, ready lines.
-process_lockstep
-    The lockstep driving loops of the node and gateway processes.
+    :func:`run_scenario`: ``hil run`` in four steps (plan, start, supervise, stop).
+launch
+    :class:`Rig`: the broker, logger, gateway, plant and ECU started and stopped in order.
+children, monitor
+    One child process and its status lines; the orchestrator's view of the bus (progress, fail-safes, RIG_CONTROL).
+options, outcome
+    :class:`RunOptions` (and the run folder's name and cleanup); :class:`RunOutcome`, :class:`RunStatus`.
+node_process
+    The body of ``hil plant``, ``hil ecu`` and ``hil gateway`` behind a typed :class:`NodeProcessOptions`.
+process, process_gateway, process_lockstep
+    The driving loops: plant/ECU real time, the gateway's event loop, lockstep.
+hygiene
+    Stop signals, dying with the orchestrator, ready/done lines, exit statistics.
 bus_io
     Bus senders and receivers of the node processes (bus errors as one-line :class:`~hil.errors.BusError`).
 progress
-    :class:`Progress`: a dependency-free progress display on stderr for long commands.
+    :class:`Progress`, :class:`CountProgress`: dependency-free progress displays on stderr for long commands.
 
 See docs/running.md and docs/architecture.md.
 """
