@@ -22,7 +22,21 @@ replay
 jitter
     Period jitter, wake latency, injected delay (frames matched across segments).
 analysis
-    :func:`analyse_run`: every metric of a run from its MCAP alone.
+    :func:`analyse_run`: a run from its MCAP, plus its folder's counters and outcome when there is one.
+metrics
+    :class:`RunMetrics`: every metric a budget can limit, defined once (summary.json, report, check, plugin).
+loss
+    Every frame that did not arrive, by cause (loss model, bus, logger, unknown); rejects apart.
+offline
+    The one offline comparison: the run's plan simulated, unquantized and quantized, against the rig.
+applied
+    The per-step delays a run applied, read back from its log, and the offline run they drive.
+counters
+    The processes' own counters read back (``nodes/<node>.json``, the logger's drops).
+summary
+    ``summary.json`` of a run folder (:func:`summarize_run`, called by ``hil run`` after the run).
+run_report
+    ``trajectory.png`` and ``report.md`` of a run folder.
 report
     ``report.html`` with inline PNG plots (opens without a server).
 budget
