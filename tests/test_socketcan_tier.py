@@ -62,6 +62,8 @@ from hil.scenario import load_scenario
 from hil.scenario import plan_run
 from hil.sim.scenario_run import run_spec
 
+from conftest import assert_hil_check_agrees_with_summary
+
 pytestmark = pytest.mark.socketcan
 
 #: Environment variable naming a JSON file with the embedded-bus lockstep trace of
@@ -190,7 +192,10 @@ def hil_run(scenario: Path, out: Path, *, bus: str, extra: tuple = ()) -> tuple[
     code = hil("run", scenario, "--bus", bus, "--out", out, "--no-plots", "--probe-s", "0", "--no-progress",
                "--no-rt", "--ready-timeout", READY_TIMEOUT_S, *extra)
     name = load_scenario(scenario).name
-    return code, out / name, time.monotonic() - t0
+    wall = time.monotonic() - t0
+    if (out / name / "summary.json").exists():
+        assert_hil_check_agrees_with_summary(out / name)  # every run of the suite: one definition of each metric
+    return code, out / name, wall
 
 
 def tracking_trace(mcap: Path) -> tuple[list[int], list[float]]:
@@ -537,11 +542,11 @@ def test_canplayer_replay_of_exported_segments_drives_a_plant_and_an_ecu_to_the_
     # that segment's node only (the ECU segment without the ECU's own frames, the plant segment
     # without the plant's); canplayer plays them, merged in time order, with the recorded timing.
     # A fresh PlantNode on vcan1 and EcuNode on vcan0, each driven by the lockstep shell of
-    # hil plant / hil ecu (hil.rig.process.run_node_lockstep), step on the replayed RIG_SYNC ticks.
+    # hil plant / hil ecu (hil.run.process.run_node_lockstep), step on the replayed RIG_SYNC ticks.
     # Deterministic nodes fed the same frames answer with the same frames: every TRACKING_STATE the
     # replayed plant sends and every STEERING_CMD of the replayed ECU decode to exactly the
     # recorded rows (values, counters and CRCs), captured by a second candump.
-    from hil.rig.process import run_node_lockstep
+    from hil.run.process_lockstep import run_node_lockstep
 
     assert lockstep_run["code"] == 0
     sc = load_scenario(scenarios["lockstep"])

@@ -60,7 +60,7 @@ from hil.disturbance import Disturbance
 from hil.model import TABLE1, DiscretePlant, SensorSpec, VehicleParams
 from hil.scenario.nodes import PlantConfig
 from hil.rig.node import NodeStats, RigNode
-from hil.scenario.plan import run_steps
+from hil.scenario.plan import natural_duration_s, run_steps
 
 __all__ = ["PlantNode", "PlantStats"]
 
@@ -148,7 +148,10 @@ class PlantNode(RigNode):
         self.params = params
         self.speed_mps = self.model.model.speed_mps
         self.preview_distance_m = self.model.model.preview_distance_m
-        self.n_steps = run_steps(path.length_m / self.speed_mps + settle_s, dt_s) if n_steps is None else int(n_steps)
+        if n_steps is None:
+            self.n_steps = run_steps(natural_duration_s(path.length_m, self.speed_mps, settle_s), dt_s)
+        else:
+            self.n_steps = int(n_steps)
         # The exogenous inputs exactly as the simulator computes them (hil.sim.closed_loop._exogenous):
         # the curvature rho(V * (k * dt)), the disturbance inputs at t_k = k dt, the sensor noise.
         t = np.arange(self.n_steps + 1) * dt_s

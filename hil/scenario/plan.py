@@ -28,10 +28,15 @@ from hil.scenario.gateway import DIRECTIONS, GatewayConfig
 from hil.scenario.nodes import CLOCKS, MAX_DURATION_S, EcuConfig, PlantConfig, RigConfig
 from hil.scenario.spec import Scenario
 
-__all__ = ["RunPlan", "plan_run", "run_steps", "timing_warnings", "MAX_STEPS"]
+__all__ = ["RunPlan", "plan_run", "run_steps", "natural_duration_s", "timing_warnings", "MAX_STEPS"]
 
 #: Most steps a run may have: bounds what a typo (a tiny speed, a huge rate) asks the processes to allocate.
 MAX_STEPS = 10_000_000
+
+
+def natural_duration_s(path_length_m: float, speed_mps: float, settle_s: float) -> float:
+    """A run's length without ``[rig].duration_s`` or ``--duration``: the path at speed, then ``settle_s`` (s)."""
+    return path_length_m / speed_mps + settle_s
 
 
 def run_steps(duration_s: float, dt_s: float) -> int:
@@ -98,6 +103,15 @@ class RunPlan:
         return self.fwd_delay_steps + self.back_delay_steps
 
     @property
+    def nominal_command_age_s(self) -> float:
+        """How old the command in force at a plant step is when the loop keeps its timing (s).
+
+        ``dt + fwd + back`` with the directions' nominal delays: one step of the zero-order hold plus the
+        round trip (what ``summary.json``'s ``command_age_s.nominal`` compares the measured ages with).
+        """
+        return self.dt_s + self.gateway.fwd.nominal_s + self.gateway.back.nominal_s
+
+    @property
     def startup_s(self) -> float:
         """The longer of the two nodes' startup timeouts (s): how long a run may take to get going."""
         return max(self.plant.startup_timeout_s, self.ecu.startup_timeout_s)
@@ -158,7 +172,7 @@ def plan_run(scenario: Scenario, *, clock: str | None = None, duration_s: float 
         raise ConfigError(f"duration must be > 0 and <= {MAX_DURATION_S:g} s, got {duration_s!r}")
     path = scenario.build_path() if path is None else path
     speed = scenario.plant_speed_mps
-    duration = duration_s or scenario.rig.duration_s or path.length_m / speed + scenario.settle_s
+    duration = duration_s or scenario.rig.duration_s or natural_duration_s(path.length_m, speed, scenario.settle_s)
     if not duration <= MAX_DURATION_S:
         raise ConfigError(f"{where}: the run would last {duration:.4g} s (path {path.length_m:.4g} m at "
                           f"{speed:g} m/s); at most {MAX_DURATION_S:g} s")
