@@ -9,6 +9,10 @@
                                   :func:`open_bus` or the ``HIL_EMBEDDED_BUS``
                                   environment variable, in that order.
 ``embedded:vcan0@HOST:PORT``      The same with the broker address in the spec.
+``embedded:vcan0@ADDR?key=FILE``  The same, authenticating with the run's secret in
+                                  ``FILE`` (a 0600 key file, :mod:`hil.can.auth`);
+                                  without ``?key=`` the secret comes from
+                                  ``HIL_BUS_KEY_FILE`` / ``HIL_BUS_KEY_FD`` if set.
 ``auto:vcan0``                    SocketCAN if ``vcan0`` exists and is up, else embedded.
 ================================  ===================================================
 
@@ -67,19 +71,24 @@ class BusSpec:
     address
         Embedded broker address (``127.0.0.1:PORT`` or ``unix:PATH``), only
         for ``embedded``/``auto`` specs, ``None`` if not given in the spec.
+    key_file
+        Key file with the run's secret (``?key=FILE``), only for
+        ``embedded``/``auto`` specs; ``None``: the environment's, if any.
     """
 
     kind: str
     channel: str
     address: str | None = None
+    key_file: str | None = None
 
     def __str__(self) -> str:
         text = f"{self.kind}:{self.channel}"
-        return f"{text}@{self.address}" if self.address else text
+        text = f"{text}@{self.address}" if self.address else text
+        return f"{text}?key={self.key_file}" if self.key_file else text
 
 
 def parse_bus_spec(text: str | BusSpec) -> BusSpec:
-    """Parse ``KIND:CHANNEL[@ADDRESS]``.
+    """Parse ``KIND:CHANNEL[@ADDRESS][?key=FILE]``.
 
     Raises
     ------
@@ -98,6 +107,15 @@ def parse_bus_spec(text: str | BusSpec) -> BusSpec:
     kind = kind.lower()
     if kind not in KINDS:
         raise BusSpecError(f"bus spec {text!r}: unknown kind {kind!r}; use one of {', '.join(KINDS)}")
+    rest, q, query = rest.partition("?")
+    key_file = None
+    if q:
+        name, eq, value = query.partition("=")
+        if name != "key" or not eq or not value:
+            raise BusSpecError(f"bus spec {text!r}: the only option is ?key=FILE (the run's key file)")
+        if kind not in ("embedded", "auto"):
+            raise BusSpecError(f"bus spec {text!r}: only embedded/auto specs take ?key=FILE")
+        key_file = value
     channel, at, address = rest.partition("@")
     if not _CHANNEL_RE.match(channel):
         raise BusSpecError(f"bus spec {text!r}: channel {channel!r} must be 1-64 of A-Z a-z 0-9 _ . -")
@@ -110,7 +128,7 @@ def parse_bus_spec(text: str | BusSpec) -> BusSpec:
             parse_address(address)
         except ConfigError as exc:
             raise BusSpecError(f"bus spec {text!r}: {exc}") from None
-    return BusSpec(kind=kind, channel=channel, address=address or None)
+    return BusSpec(kind=kind, channel=channel, address=address or None, key_file=key_file)
 
 
 def socketcan_available(channel: str) -> bool:
@@ -152,7 +170,7 @@ def resolve_bus_spec(spec: str | BusSpec) -> BusSpec:
         return spec
     if socketcan_available(spec.channel):
         return BusSpec("socketcan", spec.channel)
-    return BusSpec("embedded", spec.channel, spec.address)
+    return BusSpec("embedded", spec.channel, spec.address, spec.key_file)
 
 
 def open_bus(spec: str | BusSpec, *, address: str | None = None, receive_own_messages: bool = False,
@@ -201,4 +219,5 @@ def open_bus(spec: str | BusSpec, *, address: str | None = None, receive_own_mes
         parse_address(where)
     except ConfigError as exc:
         raise BusSpecError(str(exc)) from None
-    return EmbeddedBus(spec.channel, address=where, receive_own_messages=receive_own_messages, **kwargs)
+    return EmbeddedBus(spec.channel, address=where, receive_own_messages=receive_own_messages,
+                       key_file=spec.key_file, **kwargs)
