@@ -33,7 +33,7 @@ REQUIRED = {
     "VEHICLE_STATE": ({"BETA", "R", "PSI"}, 10),
     "VEHICLE_POSE": ({"X", "Y"}, 10),
     "PATH_PROGRESS": ({"S", "STEP", "PATH_DONE"}, 10),
-    "RIG_CONTROL": ({"COMMAND", "SCENARIO_ID", "RUN_ID"}, 100),
+    "RIG_CONTROL": ({"COMMAND", "FRESHNESS", "MAC"}, 100),
     "ECU_STATUS": ({"NODE_STATE", "FAILSAFE_REASON", "DEADLINE_MISSES"}, 100),
     "PLANT_STATUS": ({"NODE_STATE", "FAILSAFE_REASON", "DEADLINE_MISSES"}, 100),
     "GATEWAY_STATUS": ({"NODE_STATE", "FAILSAFE_REASON", "DEADLINE_MISSES"}, 100),
@@ -172,7 +172,7 @@ def test_encoder_counts_0_to_14_and_wraps(db):
 
 def test_explicit_counter_does_not_advance_the_encoder(db):
     enc = E2EEncoder(db)
-    sig = {"COMMAND": "START", "SCENARIO_ID": 3, "RUN_ID": 99}
+    sig = {"COMMAND": "START", "FRESHNESS": 3, "MAC": 99}
     frame = enc.encode("RIG_CONTROL", sig, counter=7)
     assert decode_payload(enc.message("RIG_CONTROL"), frame.data)["COUNTER"] == 7
     assert enc.next_counter("RIG_CONTROL") == 0
@@ -206,7 +206,7 @@ def test_bad_values_raise_dbc_error(db, signals, match):
 
 def test_bad_counter_and_unknown_message_raise_dbc_error(db):
     enc = E2EEncoder(db)
-    sig = {"COMMAND": 0, "SCENARIO_ID": 0, "RUN_ID": 0}
+    sig = {"COMMAND": 0, "FRESHNESS": 0, "MAC": 0}
     for bad in (15, -1, 1.5):
         with pytest.raises(DbcError, match="counter"):
             enc.encode("RIG_CONTROL", sig, counter=bad)

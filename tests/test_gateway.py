@@ -240,7 +240,7 @@ def test_gilbert_elliott_through_the_gateway_counts_its_losses():
 def test_rig_control_and_sync_are_not_forwarded_but_heartbeats_are():
     enc = E2EEncoder()
     gw = Gateway(GatewayConfig(), step_s=DT)
-    ctl = enc.encode("RIG_CONTROL", {"COMMAND": "START", "SCENARIO_ID": 1, "RUN_ID": 7})
+    ctl = enc.encode("RIG_CONTROL", {"COMMAND": "START", "FRESHNESS": 1, "MAC": 7})
     sync = enc.encode("RIG_SYNC", {"STEP": 0, "FRAMES": 0})
     hb = enc.encode("PLANT_STATUS", {"NODE_STATE": "RUNNING", "FAILSAFE_REASON": "NONE", "DEADLINE_MISSES": 0,
                                      "FRAMES_REJECTED": 0, "WAKE_LATENCY_MAX": 0.0})

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from hil.can.codec import E2EEncoder, decode_payload, load_dbc
+from hil.can.secoc import SecOCSigner, control_key
 from hil.can.enums import ControllerMode, FailsafeReason, NodeState
 from hil.control.factory import ControllerConfig, make_controller
 from hil.errors import ConfigError, SimulationError
@@ -189,10 +190,11 @@ def test_plant_failsafe_latches_after_N_periods_without_a_command_and_ramps_to_z
         plant.on_frame(steering(enc, 0.02, step=k), k * DT)
         plant.step(k, k * DT)
     assert plant.state == NodeState.FAILSAFE and plant.delta_applied_rad == 0.0
-    # reset clears it (back to READY), start runs again from step 0 of a new run
-    plant.reset()
-    assert plant.state == NodeState.READY and plant.failsafe_reason == FailsafeReason.NONE
-    assert plant.start() and plant.stats.failsafe_events == 1
+    # a reset never clears it (only a new node object, i.e. a new run, does): refused and counted
+    assert not plant.reset()
+    assert plant.state == NodeState.FAILSAFE and plant.failsafe_reason == FailsafeReason.INPUT_TIMEOUT
+    assert not plant.start() and plant.stats.failsafe_events == 1 and plant.stats.resets_refused == 1
+    assert plant.stats.failsafe_reason == "INPUT_TIMEOUT"
 
 
 def test_plant_without_any_command_latches_after_the_startup_timeout(path, db):
@@ -302,16 +304,22 @@ def test_plant_pose_offsets_the_cg_along_the_path_normal(path, db):
 # -- state machine: RIG_CONTROL, RIG_SYNC ---------------------------------------------------------
 
 
+_SIGNERS: dict = {}
+
+
 def control(enc, command, run_id=7):
-    return enc.encode("RIG_CONTROL", {"COMMAND": command, "SCENARIO_ID": 1, "RUN_ID": run_id})
+    """A RIG_CONTROL frame signed for run ``run_id`` (one freshness counter per run and encoder)."""
+    signer = _SIGNERS.setdefault((id(enc), run_id), SecOCSigner(enc.db, control_key(run_id=run_id)))
+    return enc.encode("RIG_CONTROL", signer.sign({"COMMAND": command}))
 
 
 def test_rig_control_drives_the_state_machine_and_foreign_runs_are_ignored(path, db):
-    plant = PlantNode(path=path, speed_mps=V, db=db, run_id=7)
+    plant = PlantNode(path=path, speed_mps=V, db=db, control_key=control_key(run_id=7))
     rig = E2EEncoder(db)
     assert names(db, plant.step(0, 0.0)) == ["PLANT_STATUS"]  # READY: heartbeat only, nothing integrates
     plant.on_frame(control(rig, "START", run_id=8), 0.0)
     assert plant.state == NodeState.READY and plant.stats.foreign_commands == 1
+    assert plant.stats.control_rejects["bad_mac"] == 1
     plant.on_frame(control(rig, "START"), 0.0)
     assert plant.state == NodeState.RUNNING
     frames = plant.step(5, 0.005)  # first running slot: run step 0

@@ -145,7 +145,7 @@ def _lockstep_threads(sc, n_steps, *, with_ecu=True, stall_s=5.0):
     time.sleep(0.2)
     enc = {"ecu": E2EEncoder(clip=True), "plant": E2EEncoder(clip=True)}
     for seg in ("plant", "ecu"):
-        buses[f"ctl_{seg}"].send(enc[seg].encode("RIG_CONTROL", {"COMMAND": 1, "SCENARIO_ID": 0, "RUN_ID": 0}))
+        buses[f"ctl_{seg}"].send(enc[seg].encode("RIG_CONTROL", {"COMMAND": 1, "FRESHNESS": 0, "MAC": 0}))
     logged = []
     t_end = time.monotonic() + 120
     while any(t.is_alive() for t in threads) and time.monotonic() < t_end:
@@ -211,10 +211,10 @@ def test_the_realtime_node_loop_runs_on_its_clock_until_stop():
     th.start()
     enc = E2EEncoder(clip=True)
     time.sleep(0.1)
-    peer.send(enc.encode("RIG_CONTROL", {"COMMAND": 1, "SCENARIO_ID": 0, "RUN_ID": 0}))
+    peer.send(enc.encode("RIG_CONTROL", {"COMMAND": 1, "FRESHNESS": 0, "MAC": 0}))
     t0 = time.monotonic()
     time.sleep(0.2)
-    peer.send(enc.encode("RIG_CONTROL", {"COMMAND": 2, "SCENARIO_ID": 0, "RUN_ID": 0}))
+    peer.send(enc.encode("RIG_CONTROL", {"COMMAND": 2, "FRESHNESS": 0, "MAC": 0}))
     t1 = time.monotonic()
     th.join(10)
     stop.set()

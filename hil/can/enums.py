@@ -59,3 +59,4 @@ class FailsafeReason(IntEnum):
     BUS_ERROR = 9
     INTERNAL_ERROR = 10
     TRACKING_LIMIT = 11
+    FOREIGN_SENDER = 12  #: frames with the node's own transmit IDs that it did not send (a second sender)

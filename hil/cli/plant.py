@@ -53,7 +53,9 @@ def add_node_arguments(p: argparse.ArgumentParser, node: str, *, phase: float, p
     p.add_argument("--timing-to", default=None, metavar="ADDR",
                    help="send loop timing to the logger at ADDR (hil log's ready line; default $HIL_TIMING_ADDRESS)")
     p.add_argument("--run-id", type=int, default=None, metavar="N",
-                   help="obey RIG_CONTROL of this RUN_ID only (default: any)")
+                   help="obey only RIG_CONTROL of this run (a MAC keyed by the id; binding, not security); the "
+                        "run's secret in $HIL_BUS_KEY_FILE/$HIL_BUS_KEY_FD, if set, keys the MAC instead "
+                        "(default: obey any)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="run length: the node stops after ceil(S/dt) run steps (default [rig].duration_s, else "
                         "path length / speed + settle_s, as the simulator)")
@@ -90,14 +92,18 @@ def run_node(args: argparse.Namespace, name: str) -> int:
     plan = load(args)
     clock, n_steps = plan.clock, plan.n_steps
     options = realtime_options(args)
+    from hil.can.auth import load_secret
+    from hil.can.secoc import control_key
+
+    key = control_key(load_secret(), args.run_id)
     if name == "plant":
         from hil.rig.plant import PlantNode
 
-        node = PlantNode.from_plan(plan, run_id=args.run_id)
+        node = PlantNode.from_plan(plan, control_key=key)
     else:
         from hil.rig.ecu import EcuNode
 
-        node = EcuNode.from_plan(plan, run_id=args.run_id)
+        node = EcuNode.from_plan(plan, control_key=key)
     bus = open_bus(args.bus)
     result = {"node": name, "exit_reason": "error"}
     try:

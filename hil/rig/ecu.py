@@ -24,7 +24,7 @@ batch dimension. Per run step ``n`` (:meth:`EcuNode.step`, period ``dt``):
    Exactly one ``STEERING_CMD`` per step in RUNNING and FAILSAFE (the
    lockstep protocol counts on it).
 
-Fail-safe (latched until reset): the controller is no longer stepped; the
+Fail-safe (latched for the life of the node): the controller is no longer stepped; the
 command ramps from the last one to zero at the steering rate limit and
 holds zero, ``MODE = FAILSAFE``.
 """
@@ -88,7 +88,7 @@ class EcuNode(RigNode):
         Run-out after the path (s): sizes the precomputed curvature table when ``n_steps`` is not given.
     n_steps
         Steps of the run (:attr:`hil.scenario.RunPlan.n_steps`): sizes the precomputed curvature table.
-    db, run_id
+    db, control_key
         See :class:`~hil.rig.node.RigNode`.
     """
 
@@ -108,7 +108,7 @@ class EcuNode(RigNode):
         settle_s: float = 3.0,
         n_steps: int | None = None,
         db: Database | None = None,
-        run_id: int | None = None,
+        control_key: bytes | None = None,
     ) -> None:
         info = controller_info(controller)
         self.controller_name = info.name
@@ -141,14 +141,14 @@ class EcuNode(RigNode):
             max_consecutive_rejects=config.max_consecutive_rejects,
             max_delta_counter=config.max_delta_counter,
             db=db,
-            run_id=run_id,
+            control_key=control_key,
         )
         self._inputs_accepted = 0
         self._input_holds = 0
 
     @classmethod
     def from_plan(cls, plan, *, config: EcuConfig | None = None, known_delay_steps: int | None = None,
-                  db: Database | None = None, run_id: int | None = None) -> EcuNode:
+                  db: Database | None = None, control_key: bytes | None = None) -> EcuNode:
         """The ECU of a :class:`hil.scenario.RunPlan`.
 
         ``config`` defaults to the ``[ecu]`` table; ``known_delay_steps`` (predictors only) to the
@@ -165,7 +165,7 @@ class EcuNode(RigNode):
             config=plan.ecu if config is None else config,
             n_steps=plan.n_steps,
             db=db,
-            run_id=run_id,
+            control_key=control_key,
         )
 
     def _reset_node(self) -> None:

@@ -8,13 +8,17 @@ socket and never reads a clock.
 State machine (``NODE_STATE`` of the ``*_STATUS`` heartbeat)::
 
     READY --start()/RIG_CONTROL START--> RUNNING --fault--> FAILSAFE
-      ^                                     |                  |
-      +---------- reset()/RIG_CONTROL RESET -+------------------+
-    RUNNING/FAILSAFE --stop()/RIG_CONTROL STOP--> STOPPED --reset()--> READY
+      ^                                     |
+      +---------- reset()/RIG_CONTROL RESET -+
+    RUNNING/FAILSAFE --stop()/RIG_CONTROL STOP--> STOPPED --reset() (no fail-safe latched)--> READY
 
-The fail-safe **latches**: once entered it is left only by a reset, never by
-inputs coming back (an input that failed once is not trusted to be right
-again without an operator; the first cause is kept in ``FAILSAFE_REASON``).
+The fail-safe **latches** for the life of the node object: once entered it
+is left neither by inputs coming back (an input that failed once is not
+trusted to be right again without an operator) nor by a reset or a
+``RIG_CONTROL`` RESET, which are refused and counted (``resets_refused``);
+only a new run, i.e. a new node object, starts clean. STOP still stops a
+node in fail-safe (STOPPED, the reason kept). The first cause is kept in
+``FAILSAFE_REASON`` and :attr:`NodeStats.failsafe_reason`.
 
 Receive path (:meth:`RigNode.on_frame`): every frame goes through a
 :class:`hil.can.parser.CanParser` (unknown ID, DLC, CRC, counter checks; never
@@ -23,10 +27,19 @@ raises). Rejected frames of the node's *guarded* inputs (the plant's
 ``max_consecutive_rejects`` of them in a row latch the fail-safe with the
 reason of the last one (:data:`REJECT_TO_REASON`). An accepted frame ends the
 streak. ``RIG_CONTROL`` drives the state machine, read as a level (the requested
-state, repeated every 100 ms: a repetition changes nothing; frames of another
-``RUN_ID`` than the node's, when it has one, are ignored and counted);
-``RIG_SYNC`` (lockstep only) records the gateway's tick and checks its frame
-count.
+state, repeated every 100 ms: a repetition changes nothing). A node with a
+``control_key`` (:func:`hil.can.secoc.control_key`) obeys only frames whose
+SecOC MAC and freshness verify (:class:`hil.can.secoc.SecOCVerifier`); the
+others are ignored and counted (``foreign_commands``, by reason in
+``control_rejects``). ``RIG_SYNC`` (lockstep only) records the gateway's tick
+and checks its frame count.
+
+Second sender (cf. panda's relay-malfunction check): a frame with one of the
+node's *own* transmit IDs (the DBC messages whose sender is the node) was
+sent by someone else, since neither SocketCAN nor the embedded bus hands a
+node its own frames (``receive_own_messages`` off). It is counted
+(``foreign_sender_frames``) and latches ``FOREIGN_SENDER``; one seen before
+START latches it at START.
 
 Step numbering: the shell passes its loop slot ``k``; the node's *run step*
 ``n`` is ``k - k_start``, where ``k_start`` is the slot of the first
@@ -45,6 +58,7 @@ from cantools.database.can import Database
 from hil.can.codec import E2EEncoder, cycle_time_s, load_dbc
 from hil.can.enums import FailsafeReason, NodeState, RigCommand
 from hil.can.parser import CanParser
+from hil.can.secoc import SecOCVerifier
 from hil.errors import SimulationError
 
 __all__ = ["REJECT_TO_REASON", "INFRASTRUCTURE_MESSAGES", "NodeStats", "RigNode", "TIME_TOLERANCE_S"]
@@ -98,7 +112,14 @@ class NodeStats:
         ``RIG_SYNC`` frames accepted; of them, how many announced a frame
         count different from what arrived (a frame lost on the bus).
     foreign_commands
-        ``RIG_CONTROL`` frames ignored because they carried another ``RUN_ID``.
+        ``RIG_CONTROL`` frames ignored because their MAC or freshness failed
+        (a forgery, a replay, or a command of another run).
+    control_rejects
+        The same by reason (:data:`hil.can.secoc.REJECT_REASONS`).
+    foreign_sender_frames
+        Frames with the node's own transmit IDs that it did not send, by message name.
+    resets_refused
+        Resets (``reset()`` or ``RIG_CONTROL`` RESET) refused because a fail-safe had latched.
     """
 
     name: str
@@ -120,6 +141,9 @@ class NodeStats:
     sync_ticks: int = 0
     sync_mismatches: int = 0
     foreign_commands: int = 0
+    control_rejects: dict = field(default_factory=dict)
+    foreign_sender_frames: dict = field(default_factory=dict)
+    resets_refused: int = 0
 
 
 class RigNode:
@@ -140,8 +164,9 @@ class RigNode:
         Streak rule and the parser's counter tolerance.
     db
         The DBC (``None`` loads the rig's).
-    run_id
-        Accept ``RIG_CONTROL`` only with this ``RUN_ID``; ``None`` accepts any.
+    control_key
+        Obey only ``RIG_CONTROL`` frames with a valid MAC under this key
+        (:func:`hil.can.secoc.control_key`); ``None`` obeys any.
     """
 
     NODE = "NODE"
@@ -158,11 +183,11 @@ class RigNode:
         max_consecutive_rejects: int,
         max_delta_counter: int,
         db: Database | None = None,
-        run_id: int | None = None,
+        control_key: bytes | None = None,
     ) -> None:
         self.db = load_dbc() if db is None else db
         self.dt_s = float(dt_s)
-        self.run_id = run_id
+        self._secoc = SecOCVerifier(self.db, control_key) if control_key else None
         self.input_timeout_s = float(input_timeout_s)
         self.startup_timeout_s = float(startup_timeout_s)
         self.max_consecutive_rejects = int(max_consecutive_rejects)
@@ -179,6 +204,11 @@ class RigNode:
         self._id_control = self.db.get_message_by_name("RIG_CONTROL").frame_id
         self._id_sync = self.db.get_message_by_name("RIG_SYNC").frame_id
         self._not_counted = {self.db.get_message_by_name(n).frame_id for n in INFRASTRUCTURE_MESSAGES}
+        self._own = {m.frame_id: m.name for m in self.db.messages
+                     if self.NODE in m.senders and not m.is_extended_frame}
+        self._foreign_sender: Counter = Counter()
+        self._foreign_pending_s: float | None = None
+        self._resets_refused = 0
         status = self.db.get_message_by_name(self.STATUS_MESSAGE)
         self._status_every = max(1, round(cycle_time_s(status) / self.dt_s))
         self._calls = 0
@@ -211,14 +241,25 @@ class RigNode:
     def _reset_node(self) -> None:
         """Subclass hook: back to the initial dynamic state."""
 
-    def reset(self) -> None:
-        """Back to READY at the start of the scenario; clears a latched fail-safe.
+    @property
+    def failsafe_latched(self) -> bool:
+        """Whether a fail-safe has latched in this node object (for good: only a new node clears it)."""
+        return self._failsafe_events > 0
 
-        Counters of the run (frames, rejects, fail-safe events) are kept; the
-        alive counters of the node's own frames continue (as a real ECU's do).
+    def reset(self) -> bool:
+        """Back to READY at the start of the scenario, unless a fail-safe has latched; returns whether it did.
+
+        A reset never clears a latched fail-safe: it is refused and counted
+        (``resets_refused``), the state and the first reason stay. Counters of
+        the run (frames, rejects, fail-safe events) are kept; the alive
+        counters of the node's own frames continue (as a real ECU's do).
         """
+        if self.failsafe_latched:
+            self._resets_refused += 1
+            return False
         self._reset_common()
         self._status_now = True
+        return True
 
     def start(self) -> bool:
         """READY -> RUNNING (the next :meth:`step` is run step 0). Returns whether it started."""
@@ -226,6 +267,8 @@ class RigNode:
             return False
         self.state = NodeState.RUNNING
         self._status_now = True
+        if self._foreign_pending_s is not None:  # a second sender was on the bus before START
+            self.enter_failsafe(FailsafeReason.FOREIGN_SENDER, self._foreign_pending_s)
         return True
 
     def stop(self) -> None:
@@ -281,6 +324,16 @@ class RigNode:
             fid = int(msg.arbitration_id)
         except Exception:
             fid = -1
+        own = self._own.get(fid)
+        if own is not None and not msg.is_extended_id:
+            self._on_foreign_sender(own, now_s)
+            return
+        if fid == self._id_control and self._secoc is not None and not msg.is_extended_id \
+                and len(msg.data) == self._secoc.length and self._secoc.verify_frame(bytes(msg.data)):
+            # SecOC before E2E, as in AUTOSAR (SecOC below COM): a refused frame never reaches the
+            # parser, so a forgery cannot disturb the alive-counter check of the authentic frames.
+            self._foreign_commands += 1
+            return
         if fid not in self._not_counted:
             self._rx_since_sync += 1
         guarded = self._guarded.get(fid)
@@ -310,10 +363,14 @@ class RigNode:
     def _accept(self, name: str, values: dict, now_s: float) -> None:
         """Subclass hook: an accepted input frame."""
 
+    def _on_foreign_sender(self, name: str, now_s: float) -> None:
+        self._foreign_sender[name] += 1
+        if self.state == NodeState.RUNNING:
+            self.enter_failsafe(FailsafeReason.FOREIGN_SENDER, now_s)
+        elif self.state == NodeState.READY and self._foreign_pending_s is None:
+            self._foreign_pending_s = float(now_s)
+
     def _on_rig_control(self, values: dict) -> None:
-        if self.run_id is not None and int(values["RUN_ID"]) != self.run_id:
-            self._foreign_commands += 1
-            return
         # COMMAND is the requested rig state, repeated every 100 ms: act on it only where it
         # changes the node's state (START from READY, STOP from RUNNING/FAILSAFE, RESET from
         # anything but READY), so the repetitions are no-ops.
@@ -421,5 +478,8 @@ class RigNode:
             sync_ticks=self._sync_ticks,
             sync_mismatches=self._sync_mismatches,
             foreign_commands=self._foreign_commands,
+            control_rejects=dict(self._secoc.rejects) if self._secoc is not None else {},
+            foreign_sender_frames=dict(self._foreign_sender),
+            resets_refused=self._resets_refused,
             **extra,
         )

@@ -316,11 +316,14 @@ class _Monitor:
     """Reads the plant segment for progress and fail-safes; drains the ECU segment; sends RIG_CONTROL."""
 
     def __init__(self, buses: dict, db, *, run_id: int, scenario_id: int, n_steps: int) -> None:
+        from hil.can.auth import load_secret
         from hil.can.codec import E2EEncoder
+        from hil.can.secoc import SecOCSigner, control_key
 
         self.buses = buses
         self.db = db
         self.encoders = {seg: E2EEncoder(db, clip=True) for seg in buses}
+        self.signer = SecOCSigner(db, control_key(load_secret(), run_id))  # the nodes' key (hil.cli.plant)
         self.run_id, self.scenario_id, self.n_steps = run_id, scenario_id, n_steps
         self.ids = {db.get_message_by_name(n).frame_id: db.get_message_by_name(n)
                     for n in ("PATH_PROGRESS", "PLANT_STATUS", "ECU_STATUS", "GATEWAY_STATUS")}
@@ -338,8 +341,7 @@ class _Monitor:
 
         self.command = command
         for seg in order:
-            frame = self.encoders[seg].encode("RIG_CONTROL", {"COMMAND": int(command), "SCENARIO_ID": self.scenario_id,
-                                                              "RUN_ID": self.run_id})
+            frame = self.encoders[seg].encode("RIG_CONTROL", self.signer.sign({"COMMAND": int(command)}))
             try:
                 self.buses[seg].send(frame)
             except Exception as exc:  # noqa: BLE001 - the broker gone is reported by the caller

@@ -29,7 +29,7 @@ that whole interval: in lockstep the ECU's answer to ``x[n-1]`` arrives
 before step ``n`` exactly as in the simulator; in real time this is exact
 whenever plant -> ECU -> plant takes less than one period.
 
-Fail-safe (latched until :meth:`reset` or ``RIG_CONTROL`` RESET): causes are
+Fail-safe (latched for the life of the node; a reset does not clear it): causes are
 a stale command feed (``INPUT_TIMEOUT``), ``max_consecutive_rejects``
 rejected ``STEERING_CMD`` frames in a row (``BAD_CRC``, ``STALE_COUNTER``,
 ``COUNTER_JUMP``, ``WRONG_DLC``), ``|e_y| > tracking_limit_m``
@@ -113,7 +113,7 @@ class PlantNode(RigNode):
         Steps of the run (:attr:`hil.scenario.RunPlan.n_steps`); sizes the curvature table.
     db
         The DBC (``None`` loads the rig's).
-    run_id
+    control_key
         See :class:`~hil.rig.node.RigNode`.
     """
 
@@ -132,7 +132,7 @@ class PlantNode(RigNode):
         settle_s: float = 3.0,
         n_steps: int | None = None,
         db: Database | None = None,
-        run_id: int | None = None,
+        control_key: bytes | None = None,
     ) -> None:
         self.path = path
         self.config = config
@@ -153,7 +153,7 @@ class PlantNode(RigNode):
             max_consecutive_rejects=config.max_consecutive_rejects,
             max_delta_counter=config.max_delta_counter,
             db=db,
-            run_id=run_id,
+            control_key=control_key,
         )
         self._periodic = []
         for phase, name in enumerate(_PERIODIC):
@@ -167,11 +167,11 @@ class PlantNode(RigNode):
 
     @classmethod
     def from_plan(cls, plan, *, config: PlantConfig | None = None, db: Database | None = None,
-                  run_id: int | None = None) -> PlantNode:
+                  control_key: bytes | None = None) -> PlantNode:
         """The plant of a :class:`hil.scenario.RunPlan` (its ``[plant]`` table unless ``config`` is given)."""
         sc = plan.scenario
         return cls(path=plan.path, speed_mps=sc.speed_mps, dt_s=plan.dt_s, config=plan.plant if config is None else config,
-                   limits=sc.limits, n_steps=plan.n_steps, db=db, run_id=run_id)
+                   limits=sc.limits, n_steps=plan.n_steps, db=db, control_key=control_key)
 
     def _reset_node(self) -> None:
         self.x = np.zeros(4)
