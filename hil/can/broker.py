@@ -236,7 +236,12 @@ class _Broker:
             self._drop(c, str(exc))
             return
         if not chunk:
-            self._drop(c, "closed by peer")
+            if not c.joined:  # gone before joining: after our challenge, it had no (valid) key
+                if c.want is not None:
+                    self.stats.auth_failures += 1
+                else:
+                    self.stats.hello_failures += 1
+            self._drop(c, "closed by peer" if c.joined else "closed by peer before joining")
             return
         c.inbuf += chunk
         while not c.joined:
