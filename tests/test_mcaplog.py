@@ -133,7 +133,7 @@ def test_two_virtual_buses_channels_counts_and_order_exact(two_segment_log):
     with read_run(path) as log:
         assert log.complete and log.problems == []
         expected = {L.raw_topic(s) for s in sent} | {L.decoded_topic(s, m.name) for s in sent for m in DB.messages}
-        assert {c.topic for c in log.channels.values()} == expected
+        assert {c.topic for c in log.channels.values()} == expected | {L.STATUS_TOPIC}  # the logger's status (v2)
         assert log.frame_counts() == {s: len(m) for s, m in sent.items()}
         for seg, msgs in sent.items():
             got = list(log.frame_records(seg, order="file"))
@@ -225,7 +225,8 @@ def test_every_schema_is_valid_json_schema_and_every_record_validates(tmp_path):
         assert channel.message_encoding == L.MESSAGE_ENCODING
         validators[schema.id].validate(json.loads(message.data))
         n += 1
-    assert n == len(db.messages) * 30 * 2 + 2 + 1  # raw + decoded, FD and error raw only, 1 timing batch
+    # raw + decoded, FD and error raw only, 1 timing batch, 1 logger status (at finish)
+    assert n == len(db.messages) * 30 * 2 + 2 + 1 + 1
 
 
 FLOAT_DBC = """VERSION ""

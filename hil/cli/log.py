@@ -5,9 +5,14 @@
 
 Prints one line ``ready timing=HOST:PORT`` on stdout once it listens on every
 bus (an orchestrator waits for the word ``ready``; nodes send their loop timing
-to the address, see hil.mcaplog.timing), stops on SIGINT/SIGTERM or after
-``--duration``, finishes a valid file and prints a one-line summary. Layout:
-docs/mcap.md.
+to the address, see hil.mcaplog.timing), stops on SIGINT/SIGTERM/SIGHUP/SIGQUIT
+or after ``--duration``, finishes a valid file and prints a one-line summary.
+It runs at real-time priority where permitted (``--rt``, SCHED_FIFO
+``--priority``, below the nodes and the broker). If it cannot keep up, it
+drops frames beyond ``--max-backlog`` and counts them (the summary line, the
+MCAP, ``--stats-out``). Exit status: 0 every received frame logged; 1 a bus
+failed; 3 frames were dropped (the file is complete and says how many); 2 bad
+arguments. Layout: docs/mcap.md.
 """
 
 from __future__ import annotations
@@ -42,6 +47,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--chunk-size", type=int, default=1 << 20, metavar="BYTES", help="chunk size (default 1 MiB)")
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
     p.add_argument("--fsync", action="store_true", help="fsync on every flush (survives a machine crash)")
+    p.add_argument("--max-backlog", type=int, default=None, metavar="FRAMES",
+                   help="frames that may wait to be written before new ones are dropped and counted "
+                        "(default 20000, about 3 s of the rig)")
+    p.add_argument("--rt", action=argparse.BooleanOptionalAction, default=True,
+                   help="SCHED_FIFO at --priority where permitted (a warning where not; default on)")
+    p.add_argument("--priority", type=int, default=60, metavar="P",
+                   help="SCHED_FIFO priority with --rt (default 60: below the nodes' 80-85 and the broker's 70)")
+    p.add_argument("--stats-out", type=Path, default=None, metavar="FILE",
+                   help="write the logger's counters (status, frames and drops per segment, backlog) as JSON")
     p.add_argument("--metadata", action="append", metavar="NAME=FILE.json", default=[],
                    help="add a metadata record NAME from a JSON object file (values as strings; repeatable), "
                         "e.g. hil.host_probe=host_probe.json as hil run does")
@@ -92,12 +106,17 @@ def parse_buses(items: list[str] | None) -> dict[str, str]:
 
 def run(args: argparse.Namespace) -> int:
     from hil.can.bus import open_bus
+    from hil.mcaplog.recorder import DEFAULT_MAX_BACKLOG, FrameLogger
     from hil.mcaplog.timing import TimingReceiver
-    from hil.mcaplog.recorder import FrameLogger
     from hil.mcaplog.writer import RunLogWriter
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
+    max_backlog = DEFAULT_MAX_BACKLOG if args.max_backlog is None else args.max_backlog
+    if max_backlog < 1:
+        raise ConfigError(f"--max-backlog must be >= 1 frame, got {max_backlog}")
+    if args.rt and not 1 <= args.priority <= 99:
+        raise ConfigError(f"--priority must be 1..99, got {args.priority}")
     specs = parse_buses(args.bus)
     metadata = read_metadata(args.metadata)
     stop = threading.Event()
@@ -105,8 +124,12 @@ def run(args: argparse.Namespace) -> int:
     def on_signal(signum, frame) -> None:
         stop.set()
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
         signal.signal(sig, on_signal)
+    if args.rt:  # before the receive threads start: they inherit the policy
+        from hil.rt.setup import configure_realtime
+
+        configure_realtime(priority=args.priority, lock_memory=False, freeze_gc=False, pm_qos_latency_us=None)
 
     buses = {}
     timing = None
@@ -132,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
             line = "ready" + (f" timing={timing.address}" if timing else "")
             print(line, flush=True)
 
-        flog = FrameLogger(writer, buses, timing=timing)
+        flog = FrameLogger(writer, buses, timing=timing, max_backlog=max_backlog)
         stats = flog.run(stop_event=stop, duration_s=args.duration, on_ready=ready)
         if stop.is_set():
             stats.stop_reason = "signal"
@@ -147,6 +170,8 @@ def run(args: argparse.Namespace) -> int:
                 bus.shutdown()
             except Exception:  # noqa: BLE001 - closing is best effort at exit
                 pass
+    if args.stats_out is not None:
+        write_stats(args.stats_out, stats.to_dict())
     try:
         print(f"hil log: {stats.summary_line(args.out)}", flush=True)
     except BrokenPipeError:
@@ -155,4 +180,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil log: error: bus failed: {', '.join(f'{s}: {e}' for s, e in stats.bus_errors.items())}",
               file=sys.stderr)
         return 1
+    if stats.dropped_total:
+        print(f"hil log: error: dropped {stats.dropped_total} frames it could not write in time "
+              f"({', '.join(f'{s} {n}' for s, n in stats.dropped.items())}); the log is complete otherwise",
+              file=sys.stderr)
+        return 3
     return 0
+
+
+def write_stats(path: Path, data: dict) -> None:
+    """Write ``data`` as JSON to ``path`` (its folder created), atomically."""
+    import json
+    import os
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, path)

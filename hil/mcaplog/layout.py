@@ -13,6 +13,10 @@ Topics
     ``hil.decoded.<MESSAGE>``, generated from the DBC).
 ``/timing/<node>``
     Per-cycle timing of a real-time node, in batches (schema ``hil.TimingBatch``).
+``/hil/logger``
+    The logger's own status at every flush: frames logged and dropped so far
+    (schema ``hil.LoggerStatus``), so that a file cut short by a crash still
+    says what the logger had to drop.
 
 ``<segment>`` is the logical segment name given to the logger (``ecu``,
 ``plant``), not the bus channel (``vcan0``), so that the topics of a run do
@@ -43,6 +47,9 @@ __all__ = [
     "JSON_SCHEMA_DIALECT",
     "FRAME_SCHEMA_NAME",
     "TIMING_SCHEMA_NAME",
+    "STATUS_TOPIC",
+    "STATUS_SCHEMA_NAME",
+    "status_schema",
     "DBC_MEDIA_TYPE",
     "SCENARIO_MEDIA_TYPE",
     "RUN_METADATA",
@@ -62,7 +69,9 @@ __all__ = [
 ]
 
 #: Version of this layout, stored in the ``hil.run`` metadata (``layout_version``).
-LAYOUT_VERSION = 1
+#: 2: the ``/hil/logger`` status topic, ``dropped.*``/``status`` in ``hil.summary``, and
+#: ``RIG_CONTROL`` with ``FRESHNESS``/``MAC`` instead of ``SCENARIO_ID``/``RUN_ID`` (its decoded schema).
+LAYOUT_VERSION = 2
 #: MCAP message encoding of every channel.
 MESSAGE_ENCODING = "json"
 #: MCAP schema encoding of every schema.
@@ -73,6 +82,10 @@ JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 FRAME_SCHEMA_NAME = "hil.CanFrame"
 #: Schema name of the timing channels.
 TIMING_SCHEMA_NAME = "hil.TimingBatch"
+#: Topic of the logger's status messages.
+STATUS_TOPIC = "/hil/logger"
+#: Schema name of the logger's status messages.
+STATUS_SCHEMA_NAME = "hil.LoggerStatus"
 #: Media type of the DBC attachment.
 DBC_MEDIA_TYPE = "text/x-dbc"
 #: Media type of the scenario attachment (IANA ``application/toml``).
@@ -123,8 +136,11 @@ def parse_topic(topic: str) -> tuple[str, str, str | None] | None:
     -------
     tuple or None
         ``("raw", segment, None)``, ``("decoded", segment, message)``,
-        ``("timing", node, None)``, or ``None`` for a topic not in the layout.
+        ``("timing", node, None)``, ``("status", "logger", None)``, or
+        ``None`` for a topic not in the layout.
     """
+    if topic == STATUS_TOPIC:
+        return "status", "logger", None
     m = _RAW_RE.match(topic)
     if m:
         return "raw", m.group(1), None
@@ -300,6 +316,30 @@ def timing_schema() -> dict[str, Any]:
         },
         "required": ["node", "t_ns", "period_ns", "seq", "slot", "wake_latency_ns", "compute_ns", "cycles",
                      "deadline_misses", "dropped_cycles"],
+        "additionalProperties": False,
+    }
+
+
+def status_schema() -> dict[str, Any]:
+    """JSON Schema of the logger's status message (``hil.LoggerStatus``), written at every flush."""
+    counts = {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}}
+    return {
+        "$schema": JSON_SCHEMA_DIALECT,
+        "title": STATUS_SCHEMA_NAME,
+        "description": "The hil logger's counters when it flushed the chunk holding this message.",
+        "type": "object",
+        "properties": {
+            "timestamp": {"type": "number", "description": "Time of the flush [s since the Unix epoch]."},
+            "status": {"enum": ["ok", "dropped", "bus_error"],
+                       "description": "ok: every frame received so far is logged; dropped: some were dropped "
+                                      "(counted in dropped); bus_error: a bus failed."},
+            "frames": dict(counts, description="Frames logged so far, per segment."),
+            "dropped": dict(counts, description="Frames received but dropped so far (backlog full), per segment."),
+            "backlog": {"type": "integer", "minimum": 0, "description": "Frames waiting to be written now."},
+            "max_backlog": {"type": "integer", "minimum": 0, "description": "Most frames ever waiting."},
+            "flushes": {"type": "integer", "minimum": 0, "description": "Flushes so far (this one included)."},
+        },
+        "required": ["timestamp", "status", "frames", "dropped", "backlog", "max_backlog", "flushes"],
         "additionalProperties": False,
     }
 

@@ -181,6 +181,25 @@ class RunLog:
         s = self.metadata.get(L.SUMMARY_METADATA)
         return dict(s) if s is not None else None
 
+    def logger_status(self) -> dict | None:
+        """The logger's last ``/hil/logger`` status (its counters at its last flush), ``None`` if it has none.
+
+        ``{"status", "frames", "dropped", "backlog", "max_backlog", "flushes", "timestamp"}``: in a
+        crashed file, what the logger had logged and dropped up to the last chunk it wrote (the
+        frames of the last flush interval, which it did not write, are not counted there).
+        """
+        ids = [c.id for c in self.channels.values() if c.kind == "status"]
+        last = None
+        if ids:
+            for _, _, _, payload in self.messages(ids, order="file"):
+                last = payload
+        if last is None:
+            return None
+        try:
+            return json.loads(bytes(last))
+        except ValueError:
+            return None
+
     @property
     def segments(self) -> list[str]:
         """Segments with a raw channel, in channel order."""

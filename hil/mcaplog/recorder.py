@@ -1,10 +1,20 @@
 """Recording buses into a run log: :class:`FrameLogger` (used by ``hil log``).
 
-One receive thread per python-can bus puts ``(segment, frame)`` into a queue;
-the calling thread wakes on a 5 ms tick, writes everything queued through a
-:class:`~hil.mcaplog.writer.RunLogWriter`, drains the timing socket and lets
-the writer flush on time. On a stop every frame the buses had already
-delivered is still written (:meth:`FrameLogger.run`).
+One receive thread per python-can bus puts ``(segment, frame)`` into a
+**bounded** queue; the calling thread wakes on a 5 ms tick, writes everything
+queued through a :class:`~hil.mcaplog.writer.RunLogWriter`, drains the timing
+socket and lets the writer flush on time.
+
+Overload is never silent. When ``max_backlog`` frames wait, a receive thread
+drops the frame it just received and counts it per segment
+(:attr:`LogStats.dropped <hil.mcaplog.writer.LogStats>`), except the rig's
+control and heartbeat frames (``RIG_CONTROL``, ``RIG_SYNC``, ``*_STATUS``: a
+few per second, what a reader needs to tell what happened), which have
+``PRIORITY_HEADROOM`` more places. The counts reach every ``/hil/logger``
+status message (at each flush), the ``hil.summary`` metadata, ``hil log``'s
+last line and its exit status. On a stop every frame the buses had already
+delivered is still written (:meth:`FrameLogger.run`), also if that takes longer
+than the queue holds.
 """
 
 from __future__ import annotations
@@ -21,9 +31,15 @@ from hil.errors import ConfigError
 from hil.mcaplog.timing import TimingReceiver
 from hil.mcaplog.writer import LogStats, RunLogWriter
 
-__all__ = ["FrameLogger"]
+__all__ = ["FrameLogger", "DEFAULT_MAX_BACKLOG", "PRIORITY_MESSAGES"]
 
 logger = logging.getLogger(__name__)
+
+#: Frames that may wait to be written before new ones are dropped (about 3 s of the rig's
+#: ~6,700 frames/s over both segments, and ~10 MB; a 0.5 s stall of this VM needs ~3,400).
+DEFAULT_MAX_BACKLOG = 20_000
+#: Messages kept beyond ``max_backlog`` (up to ``PRIORITY_HEADROOM`` more) when the queue is full.
+PRIORITY_MESSAGES = ("RIG_CONTROL", "RIG_SYNC", "ECU_STATUS", "PLANT_STATUS", "GATEWAY_STATUS", "LOGGER_STATUS")
 
 
 class FrameLogger:
@@ -39,6 +55,8 @@ class FrameLogger:
         Where nodes send their timing batches.
     recv_timeout_s : float
         Receive timeout of the bus threads [s] (how fast they notice a stop).
+    max_backlog : int
+        Frames that may wait to be written; beyond, new frames are dropped and counted.
 
     Examples
     --------
@@ -50,20 +68,34 @@ class FrameLogger:
     TICK_S = 0.005
     #: Longest stretch of writing between checks of the stop condition, timing socket and flush [s].
     POLL_S = 0.02
+    #: Extra places for :data:`PRIORITY_MESSAGES` frames in a full queue.
+    PRIORITY_HEADROOM = 2000
 
     def __init__(self, writer: RunLogWriter, buses: Mapping[str, can.BusABC], *,
-                 timing: TimingReceiver | None = None, recv_timeout_s: float = 0.05) -> None:
+                 timing: TimingReceiver | None = None, recv_timeout_s: float = 0.05,
+                 max_backlog: int = DEFAULT_MAX_BACKLOG) -> None:
         unknown = set(buses) - set(writer.segments)
         if unknown:
             raise ConfigError(f"buses for segments the log does not have: {sorted(unknown)}")
+        if not (isinstance(max_backlog, int) and max_backlog >= 1):
+            raise ConfigError(f"max_backlog must be an integer >= 1 frame, got {max_backlog!r}")
         self.writer = writer
         self.buses = dict(buses)
         self.timing = timing
         self.recv_timeout_s = float(recv_timeout_s)
+        self.max_backlog = max_backlog
+        self._priority = set()
+        for name in PRIORITY_MESSAGES:
+            try:
+                self._priority.add(writer.db.get_message_by_name(name).frame_id)
+            except KeyError:
+                pass
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._stopping = threading.Event()
         self._threads: list[threading.Thread] = []
         self._alive: set[str] = set()
+        #: Frames dropped per segment (each written only by its receive thread).
+        self._dropped = {seg: 0 for seg in self.buses}
 
     def start(self) -> None:
         """Start one receive thread per bus (idempotent)."""
@@ -79,18 +111,28 @@ class FrameLogger:
     DRAIN_MAX_FRAMES = 1_000_000
 
     def _receive(self, segment: str, bus: can.BusABC) -> None:
-        put, recv, timeout, stopping = self._q.put, bus.recv, self.recv_timeout_s, self._stopping.is_set
+        put, qsize, recv, timeout = self._q.put, self._q.qsize, bus.recv, self.recv_timeout_s
+        stopping, limit = self._stopping.is_set, self.max_backlog
+        limit_priority, priority = limit + self.PRIORITY_HEADROOM, self._priority
+        dropped = self._dropped
         try:
             while not stopping():
                 msg = recv(timeout)
-                if msg is not None:
-                    put((segment, msg))
-            # Stop: take what the bus has already delivered (recv(0) never
-            # waits), so that every frame received before the stop is logged.
+                if msg is None:
+                    continue
+                n = qsize()
+                if n >= limit and (n >= limit_priority or msg.arbitration_id not in priority):
+                    dropped[segment] += 1
+                    continue
+                put((segment, msg))
+            # Stop: take what the bus has already delivered (recv(0) never waits), so that every
+            # frame received before the stop is logged; the writer keeps draining meanwhile.
             for _ in range(self.DRAIN_MAX_FRAMES):
                 msg = recv(0)
                 if msg is None:
                     break
+                while qsize() >= limit:
+                    time.sleep(0.001)
                 put((segment, msg))
         except Exception as exc:  # the bus died (broker gone, interface down)
             put((segment, exc))
@@ -114,13 +156,11 @@ class FrameLogger:
         Returns
         -------
         LogStats
-            The writer's stats (``stop_reason`` set).
+            The writer's stats (``stop_reason``, ``dropped`` set).
         """
         self.start()
         if on_ready is not None:
             on_ready()
-        w, stats, q = self.writer, self.writer.stats, self._q
-        write, get_nowait, tick = w.write_frame, q.get_nowait, self.TICK_S
         waiter = stop_event if stop_event is not None else self._stopping
         t_end = None if duration_s is None else time.monotonic() + float(duration_s)
         reason = ""
@@ -140,43 +180,55 @@ class FrameLogger:
             # second instead of 4,000 (the logger shares 2 cores with the rig).
             # (Under load, when the last pass left frames queued, no sleep.)
             if drained:
-                waiter.wait(tick)
-            backlog = q.qsize()
-            if backlog > stats.max_backlog:
-                stats.max_backlog = backlog
-            t_poll = time.monotonic() + self.POLL_S
-            drained = False
-            while True:
-                try:
-                    item = get_nowait()
-                except queue.Empty:
-                    drained = True
-                    break
-                self._handle(item, write)
-                if time.monotonic() >= t_poll:  # keep checking stop, timing and flush under load
-                    break
+                waiter.wait(self.TICK_S)
+            drained = self._write_queued(time.monotonic() + self.POLL_S)
             self._poll_timing()
-            w.maybe_flush()
+            self._update_stats()
+            # A frame waited at most a tick plus a writing pass in the queue: flush that much earlier.
+            self.writer.maybe_flush(lead_s=self.TICK_S + self.POLL_S)
         self._stopping.set()
+        while any(t.is_alive() for t in self._threads):  # write while the threads drain their buses
+            self._write_queued(time.monotonic() + self.POLL_S)
+            time.sleep(self.TICK_S)
+            self._update_stats()
+            self.writer.maybe_flush()
         for t in self._threads:
             t.join(max(1.0, 10 * self.recv_timeout_s))
-        while True:  # what was received before the threads stopped
-            try:
-                self._handle(q.get_nowait(), write)
-            except queue.Empty:
-                break
+        self._write_queued(None)  # what was received before the threads stopped
         self._poll_timing()
+        self._update_stats()
+        stats = self.writer.stats
         stats.stop_reason = stats.stop_reason or reason
+        if stats.dropped_total:
+            logger.warning("hil log: dropped %d frames the writer could not keep up with (%s)", stats.dropped_total,
+                           ", ".join(f"{s} {n}" for s, n in stats.dropped.items()))
         return stats
 
-    def _handle(self, item, write) -> None:
-        seg, msg = item
-        if isinstance(msg, BaseException):
-            self._alive.discard(seg)
-            self.writer.stats.bus_errors[seg] = str(msg) or type(msg).__name__
-            logger.warning("hil log: bus of segment %s failed: %s", seg, msg)
-            return
-        write(seg, msg)
+    def _write_queued(self, t_until: float | None) -> bool:
+        """Write queued frames until the queue is empty (True) or ``t_until`` passed (False)."""
+        q, write, stats = self._q, self.writer.write_frame, self.writer.stats
+        backlog = q.qsize()
+        if backlog > stats.max_backlog:
+            stats.max_backlog = backlog
+        get_nowait = q.get_nowait
+        while True:
+            try:
+                seg, msg = get_nowait()
+            except queue.Empty:
+                return True
+            if isinstance(msg, BaseException):
+                self._alive.discard(seg)
+                stats.bus_errors[seg] = str(msg) or type(msg).__name__
+                logger.warning("hil log: bus of segment %s failed: %s", seg, msg)
+            else:
+                write(seg, msg)
+            if t_until is not None and time.monotonic() >= t_until:  # keep checking stop, timing, flush
+                return False
+
+    def _update_stats(self) -> None:
+        st = self.writer.stats
+        st.dropped.update(self._dropped)
+        st.backlog = self._q.qsize()
 
     def _poll_timing(self) -> None:
         if self.timing is None:

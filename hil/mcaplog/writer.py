@@ -1,4 +1,4 @@
-"""Writing a run's MCAP: :class:`RunLogWriter` (the file); :class:`~hil.mcaplog.recorder.FrameLogger` feeds it from the buses.
+"""Writing a run's MCAP: :class:`RunLogWriter` (the file); :class:`hil.mcaplog.recorder.FrameLogger` feeds it from the buses.
 
 Durability
 ----------
@@ -6,10 +6,13 @@ Messages go into MCAP chunks (zstd or lz4). A chunk is closed and written
 to the operating system when it reaches ``chunk_size`` bytes *or* when
 ``flush_interval_s`` has passed since the last flush, whichever comes first
 (:meth:`RunLogWriter.maybe_flush`, called on every write and by the
-:class:`FrameLogger` every 5 ms tick, also when the buses are idle). So a crash
+``FrameLogger`` every 5 ms tick, also when the buses are idle). So a crash
 of the logger process loses at most the messages of the last
 ``flush_interval_s``; what was flushed is a sequence of complete chunks that
-:func:`hil.mcaplog.reader.read_run` recovers from a file without summary.
+:func:`hil.mcaplog.reader.read_run` reads from a file without summary and
+``hil recover`` turns into an indexed file. Every flush also writes a
+``/hil/logger`` status message (frames and drops so far) into the chunk it
+closes, so a crashed file still says what the logger had dropped.
 With ``fsync=True`` each flush also reaches the disk (a crash of the whole
 machine then loses at most the same interval).
 
@@ -19,12 +22,14 @@ writes the summary section and footer; ``hil log`` calls it on SIGINT/SIGTERM.
 Threads
 -------
 :class:`RunLogWriter` is not thread-safe: one thread writes. The
-:class:`~hil.mcaplog.recorder.FrameLogger` (also importable from here) runs
-one receive thread per bus feeding a queue that the writing thread drains.
+``FrameLogger`` runs one receive thread per bus feeding a bounded queue that
+the writing thread drains. The MCAP records are written by
+:class:`hil.mcaplog.mcapfile.McapWriter`.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import socket
@@ -36,15 +41,14 @@ from pathlib import Path
 from typing import Any
 
 import can
-import mcap
 from cantools.database.can import Database
-from mcap.writer import CompressionType, Writer
 
 import hil
 from hil.can import e2e
 from hil.can.codec import default_dbc_path, e2e_layout, load_dbc
 from hil.errors import ConfigError, LogError
 from hil.mcaplog import layout as L
+from hil.mcaplog.mcapfile import McapWriter, open_unbuffered
 from hil.mcaplog.timing import TimingBatch
 
 __all__ = ["COMPRESSIONS", "LogStats", "RunLogWriter"]
@@ -52,7 +56,7 @@ __all__ = ["COMPRESSIONS", "LogStats", "RunLogWriter"]
 logger = logging.getLogger(__name__)
 
 #: Chunk compressions :class:`RunLogWriter` accepts.
-COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+COMPRESSIONS = ("zstd", "lz4", "none")
 
 
 @dataclass
@@ -79,6 +83,13 @@ class LogStats:
         Chunks closed by the time-based flush or by the size limit's flushes.
     max_backlog : int
         Largest number of received frames waiting to be written.
+    dropped : dict of str to int
+        Per segment: frames received but not logged because the backlog was
+        full (the logger could not keep up); never silent: counted here, in
+        every ``/hil/logger`` status message, the ``hil.summary`` metadata,
+        ``hil log``'s last line and exit status.
+    backlog : int
+        Frames waiting to be written at the last status.
     stop_reason : str
         Why the logger stopped (``signal``, ``duration``, ``buses closed``, ...).
     """
@@ -95,6 +106,8 @@ class LogStats:
     duration_s: float = 0.0
     flushes: int = 0
     max_backlog: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+    backlog: int = 0
     stop_reason: str = ""
 
     @property
@@ -102,10 +115,34 @@ class LogStats:
         """Frames logged on all segments."""
         return sum(self.frames.values())
 
+    @property
+    def dropped_total(self) -> int:
+        """Frames dropped on all segments."""
+        return sum(self.dropped.values())
+
+    @property
+    def status(self) -> str:
+        """``"ok"`` (everything received is logged), ``"dropped"`` (frames dropped, counted) or ``"bus_error"``."""
+        if self.bus_errors:
+            return "bus_error"
+        return "dropped" if self.dropped_total else "ok"
+
+    def to_dict(self) -> dict:
+        """JSON-ready counters (the ``/hil/logger`` status message and ``hil log --stats-out``)."""
+        return {"status": self.status, "frames": dict(self.frames), "frames_total": self.frames_total,
+                "dropped": dict(self.dropped), "dropped_total": self.dropped_total, "backlog": self.backlog,
+                "max_backlog": self.max_backlog, "unknown_id": dict(self.unknown_id),
+                "undecodable": dict(self.undecodable), "not_data": dict(self.not_data),
+                "timing_batches": self.timing_batches, "timing_lost": self.timing_lost,
+                "timing_malformed": self.timing_malformed, "bus_errors": dict(self.bus_errors),
+                "flushes": self.flushes, "bytes": self.bytes, "duration_s": self.duration_s,
+                "stop_reason": self.stop_reason}
+
     def to_metadata(self) -> dict[str, str]:
         """Flat string map for the MCAP ``hil.summary`` metadata record."""
-        out = {"frames_total": str(self.frames_total)}
-        for name in ("frames", "unknown_id", "undecodable", "not_data"):
+        out = {"frames_total": str(self.frames_total), "dropped_total": str(self.dropped_total),
+               "status": self.status}
+        for name in ("frames", "unknown_id", "undecodable", "not_data", "dropped"):
             for seg, n in getattr(self, name).items():
                 out[f"{name}.{seg}"] = str(n)
         for seg, err in self.bus_errors.items():
@@ -121,8 +158,10 @@ class LogStats:
         segs = ", ".join(f"{s} {n} frames" for s, n in self.frames.items()) or "no segments"
         unknown, bad = sum(self.unknown_id.values()), sum(self.undecodable.values())
         where = f"{os.fspath(path)}: " if path else ""
-        text = (f"{where}{segs}; unknown id {unknown}, undecodable {bad}; {self.timing_batches} timing batches; "
-                f"{self.bytes} bytes in {self.duration_s:.1f} s")
+        drops = ", ".join(f"{s} {n}" for s, n in self.dropped.items() if n)
+        text = (f"{where}{segs}; dropped {self.dropped_total}{f' ({drops})' if drops else ''}; "
+                f"unknown id {unknown}, undecodable {bad}; {self.timing_batches} timing batches; "
+                f"{self.bytes} bytes in {self.duration_s:.1f} s; status {self.status}")
         if self.bus_errors:
             text += "; bus errors: " + ", ".join(f"{s}: {e}" for s, e in self.bus_errors.items())
         return text
@@ -240,11 +279,11 @@ class RunLogWriter:
         self._clock = clock
         self._t_start = time.monotonic()
         try:
-            self._fh = open(self.path, "wb")
+            self._fh = open_unbuffered(self.path)
         except OSError as exc:
             raise LogError(f"cannot create {self.path}: {exc.strerror or exc}") from exc
-        self._mcap = Writer(self._fh, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
-        self._mcap.start(profile="", library=f"hil {hil.__version__} (mcap-python {mcap.writer.__version__})")
+        self._mcap = McapWriter(self._fh, chunk_size=chunk_size, compression=compression,
+                                library=f"hil {hil.__version__}")
         start_ns = time.time_ns()
         info = {
             "layout_version": str(L.LAYOUT_VERSION),
@@ -288,11 +327,16 @@ class RunLogWriter:
                     dict(meta, message=m.name, frame_id=str(m.frame_id),
                          is_extended_id="true" if m.is_extended_frame else "false"))
                 s.decoded[(m.frame_id, bool(m.is_extended_frame))] = _Decoded(m, layouts[m.name], encoders[m.name], cid)
+        status_schema = self._mcap.register_schema(L.STATUS_SCHEMA_NAME, L.SCHEMA_ENCODING,
+                                                   L.schema_bytes(L.status_schema()))
+        self._status_id = self._mcap.register_channel(L.STATUS_TOPIC, L.MESSAGE_ENCODING, status_schema, {})
+        self._status_seq = 0
         self._frame_enc = L.FrameEncoder()
         self._timing_schema: int | None = None
         self._timing: dict[str, list[int]] = {}  # node -> [channel id, seq]
         self.stats = LogStats(frames={s: 0 for s in specs}, unknown_id={s: 0 for s in specs},
-                              undecodable={s: 0 for s in specs}, not_data={s: 0 for s in specs})
+                              undecodable={s: 0 for s in specs}, not_data={s: 0 for s in specs},
+                              dropped={s: 0 for s in specs})
         #: Raw frames (all segments) already written to the OS by a flush.
         self.frames_flushed = 0
         self._frames_pending = 0
@@ -421,9 +465,13 @@ class RunLogWriter:
         self._mcap.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
     # ------------------------------------------------------------------ durability
-    def maybe_flush(self) -> bool:
-        """Flush if ``flush_interval_s`` has passed since the last flush; returns whether it did."""
-        if not self._finished and self._clock() - self._last_flush >= self.flush_interval_s:
+    def maybe_flush(self, lead_s: float = 0.0) -> bool:
+        """Flush if ``flush_interval_s - lead_s`` has passed since the last flush; returns whether it did.
+
+        ``lead_s``: how much earlier to flush, for a caller whose frames waited
+        up to that long before reaching the writer (the ``FrameLogger``'s queue).
+        """
+        if not self._finished and self._clock() - self._last_flush >= self.flush_interval_s - lead_s:
             self.flush()
             return True
         return False
@@ -432,14 +480,24 @@ class RunLogWriter:
         """Close the open chunk and hand everything to the OS (and disk with ``fsync``)."""
         if self._finished:
             return
+        self.stats.flushes += 1
+        self._write_status()
         self._mcap.flush()
         if self.fsync:
             os.fsync(self._fh.fileno())
         self._last_flush = self._clock()
         self.frames_flushed += self._frames_pending
         self._frames_pending = 0
-        self.stats.flushes += 1
-        self.stats.bytes = self._fh.tell()
+        self.stats.bytes = self._mcap.tell
+
+    def _write_status(self) -> None:
+        st = self.stats
+        t_ns = time.time_ns()
+        data = json.dumps({"timestamp": t_ns / 1e9, "status": st.status, "frames": st.frames, "dropped": st.dropped,
+                           "backlog": st.backlog, "max_backlog": st.max_backlog, "flushes": st.flushes},
+                          separators=(",", ":")).encode()
+        self._mcap.add_message(self._status_id, t_ns, data, t_ns, self._status_seq & 0xFFFFFFFF)
+        self._status_seq += 1
 
     def finish(self, stop_reason: str = "finished") -> LogStats:
         """Write the last chunk, the ``hil.summary`` metadata, summary and footer; close the file.
@@ -451,14 +509,14 @@ class RunLogWriter:
         self.stats.duration_s = time.monotonic() - self._t_start
         if not self.stats.stop_reason:
             self.stats.stop_reason = stop_reason
+        self._write_status()
         meta = self.stats.to_metadata()
         meta["stop_time_ns"] = str(time.time_ns())
         self._mcap.add_metadata(L.SUMMARY_METADATA, meta)
         self._mcap.finish()
-        self._fh.flush()
         if self.fsync:
             os.fsync(self._fh.fileno())
-        self.stats.bytes = self._fh.tell()
+        self.stats.bytes = self._mcap.tell
         self._fh.close()
         self._finished = True
         self.frames_flushed += self._frames_pending
@@ -487,11 +545,3 @@ def _scenario_name(data: bytes, default: str) -> str:
         return default
     return str(name)
 
-
-def __getattr__(name: str):
-    # FrameLogger lives in hil.mcaplog.recorder (one job per module); importable from here too.
-    if name == "FrameLogger":
-        from hil.mcaplog.recorder import FrameLogger
-
-        return FrameLogger
-    raise AttributeError(f"module 'hil.mcaplog.writer' has no attribute {name!r}")
