@@ -20,9 +20,22 @@ Measured side by side in one run:
     ``decoded()``, recovery of the same file without its summary, next to the
     mcap library's ``iter_messages`` + ``json.loads`` as a baseline.
 
+``kills`` (``--only kills``)
+    The rig's line rate (6,700 frames/s over both segments, its frame mix)
+    through the broker to ``hil log`` while ``--load`` node stand-ins (1 kHz
+    loops busy ``--duty`` of each period at SCHED_FIFO 80) share the CPUs;
+    ``hil log`` is SIGKILLed at a random time 1-8 s into each of ``--kills``
+    runs; per kill: the data lost (kill time - the last frame in the file) and
+    the frames lost.
+``line-rate`` (``--only line-rate``)
+    The same load for ``--line-seconds``: frames logged vs sent, drops,
+    backlog, CPU, and the logger's RSS once a second.
+
 Usage::
 
     python benchmarks/bench_logger.py [--frames 50000] [--seconds 3] [--json out.json]
+    python benchmarks/bench_logger.py --only kills [--kills 20] [--load 3 --duty 0.25]
+    python benchmarks/bench_logger.py --only line-rate [--line-seconds 150]
 
 Figures go to docs/mcap.md; timings are never asserted in tests.
 """
@@ -314,18 +327,201 @@ def bench_reader(frames: list[can.Message], tmp: Path, repeat: int) -> dict:
     return res
 
 
+# ----------------------------------------------------------------- run-like load: kills, RSS, line rate
+
+#: The rig's line rate: ~3,350 frames/s per segment (docs/can.md), both segments logged.
+RIG_RATE_HZ = 6700.0
+
+
+def _rt_load(period_s: float, busy_s: float, stop) -> None:
+    """One stand-in for a rig node: a 1 kHz loop that computes ``busy_s`` of every period, SCHED_FIFO 80 if allowed."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))
+    except (OSError, AttributeError):
+        pass
+    t = time.monotonic()
+    while not stop.is_set():
+        t += period_s
+        end = time.monotonic() + busy_s
+        while time.monotonic() < end:
+            pass
+        wait = t - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        else:
+            t = time.monotonic()
+
+
+def _paced_sender(address: str, rate_hz: float, seconds: float, go, t0_q) -> None:
+    """The rig's frame mix at ``rate_hz`` over both channels for ``seconds`` (1 ms bursts); reports its start time."""
+    from hil.can.embedded import EmbeddedBus
+
+    frames = make_frames(int(rate_hz * 0.2))
+    buses = [EmbeddedBus("vcan0", address=address), EmbeddedBus("vcan1", address=address)]
+    go.wait(30)
+    t0_wall, t0 = time.time(), time.perf_counter()
+    t0_q.put(t0_wall)
+    i, n = 0, int(rate_hz * seconds)
+    try:
+        while i < n:
+            due = t0 + i / rate_hz
+            wait = due - time.perf_counter()
+            if wait > 5e-4:
+                time.sleep(wait)
+            buses[i & 1].send(frames[i % len(frames)])
+            i += 1
+    except Exception:  # noqa: BLE001 - the benchmark tore the bus down
+        pass
+    for b in buses:
+        b.shutdown()
+
+
+def _start_logger(address: str, path: Path, extra: list[str]) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli.main", "log", "--bus", f"ecu=embedded:vcan0@{address}",
+         "--bus", f"plant=embedded:vcan1@{address}", "--out", str(path), "--no-timing", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    line = proc.stdout.readline()
+    assert line.startswith("ready"), (line, proc.stderr.read())
+    return proc
+
+
+class _Load:
+    """``n`` node stand-ins, each busy ``duty`` of every 1 ms."""
+
+    def __init__(self, n: int, duty: float) -> None:
+        ctx = mp.get_context("fork")
+        self.stop = ctx.Event()
+        self.procs = [ctx.Process(target=_rt_load, args=(1e-3, duty * 1e-3, self.stop), daemon=True) for _ in range(n)]
+
+    def __enter__(self):
+        for p in self.procs:
+            p.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        for p in self.procs:
+            p.join(5)
+
+
+def bench_kills(n_kills: int, rate_hz: float, tmp: Path, *, load: int, duty: float, flush_s: float, seed: int) -> dict:
+    """``n_kills`` runs at the rig's line rate; each ``hil log`` is SIGKILLed at a random time; what the file lost."""
+    import random
+
+    from hil.can.embedded import EmbeddedBusServer
+
+    rng = random.Random(seed)
+    ctx = mp.get_context("fork")
+    rows = []
+    with _Load(load, duty), EmbeddedBusServer() as srv:
+        for k in range(n_kills):
+            path = tmp / f"kill-{k}.mcap"
+            t_kill_after = rng.uniform(1.0, 8.0)
+            proc = _start_logger(srv.address, path, ["--flush-interval", repr(flush_s)])
+            go, q = ctx.Event(), ctx.Queue()
+            sender = ctx.Process(target=_paced_sender, args=(srv.address, rate_hz, t_kill_after + 1.0, go, q))
+            sender.start()
+            go.set()
+            t0_wall = q.get(timeout=60)
+            time.sleep(max(0.0, t0_wall + t_kill_after - time.time()))
+            t_kill = time.time()
+            proc.kill()
+            proc.wait()
+            sender.join(30)
+            with read_run(path) as log:
+                last = max((m.timestamp for m in log.frames(order="file")), default=t0_wall)
+                logged = sum(log.frame_counts().values())
+                status = log.logger_status()
+            sent_before_kill = int((t_kill - t0_wall) * rate_hz)
+            rows.append({"kill_after_s": t_kill - t0_wall, "lost_s": t_kill - last,
+                         "frames_sent_before_kill": sent_before_kill, "frames_in_file": logged,
+                         "frames_lost": sent_before_kill - logged,
+                         "dropped_counted": (status or {}).get("dropped", {}),
+                         "max_backlog_seen": (status or {}).get("max_backlog")})
+            print(f"kill {k + 1}/{n_kills}: after {rows[-1]['kill_after_s']:.2f} s, lost {rows[-1]['lost_s']:.3f} s "
+                  f"({rows[-1]['frames_lost']} frames)", flush=True)
+    lost = sorted(r["lost_s"] for r in rows)
+    return {"rate_hz": rate_hz, "flush_interval_s": flush_s, "load_processes": load, "load_duty": duty,
+            "kills": rows, "lost_s_min": lost[0], "lost_s_median": lost[len(lost) // 2], "lost_s_max": lost[-1],
+            "within_flush_interval": sum(x <= flush_s for x in lost)}
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def bench_line_rate(seconds: float, rate_hz: float, tmp: Path, *, load: int, duty: float) -> dict:
+    """``hil log`` at the rig's line rate for ``seconds`` under the load: loss, drops, backlog, CPU and RSS over time."""
+    from hil.can.embedded import EmbeddedBusServer
+
+    ctx = mp.get_context("fork")
+    path = tmp / "line-rate.mcap"
+    samples = []
+    with _Load(load, duty), EmbeddedBusServer() as srv:
+        proc = _start_logger(srv.address, path, [])
+        go, q = ctx.Event(), ctx.Queue()
+        sender = ctx.Process(target=_paced_sender, args=(srv.address, rate_hz, seconds, go, q))
+        sender.start()
+        cpu0 = _cpu_s(proc.pid)
+        go.set()
+        t0_wall = q.get(timeout=60)
+        while sender.is_alive():
+            samples.append((time.time() - t0_wall, _rss_mb(proc.pid)))
+            sender.join(1.0)
+        cpu1 = _cpu_s(proc.pid)
+        time.sleep(1.5)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    with read_run(path) as log:
+        logged = sum(log.frame_counts().values())
+        summary = log.run_summary or {}
+    sent = int(rate_hz * seconds)
+    warm = [r for t, r in samples if t >= 5.0] or [r for _, r in samples]
+    half = len(warm) // 2
+    return {"rate_hz": rate_hz, "seconds": seconds, "load_processes": load, "load_duty": duty, "frames_sent": sent,
+            "frames_logged": logged, "dropped": summary.get("dropped_total"), "max_backlog": summary.get("max_backlog"),
+            "status": summary.get("status"), "exit_code": proc.returncode, "summary_line": out.strip(),
+            "logger_cpu_fraction_of_one_core": (cpu1 - cpu0) / seconds,
+            "rss_mb_at_5s": warm[0], "rss_mb_end": warm[-1], "rss_mb_max": max(warm),
+            "rss_mb_median_first_half": sorted(warm[:half] or warm)[len(warm[:half] or warm) // 2],
+            "rss_mb_median_second_half": sorted(warm[half:])[len(warm[half:]) // 2],
+            "rss_samples": samples}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=50_000)
     ap.add_argument("--seconds", type=float, default=3.0, help="length of the paced embedded runs")
     ap.add_argument("--read-repeat", type=int, default=4, help="reader file = frames x this")
+    ap.add_argument("--only", choices=("throughput", "kills", "line-rate"), default=None,
+                    help="run one part (default: throughput, i.e. writer/virtual/embedded/reader)")
+    ap.add_argument("--kills", type=int, default=20, help="SIGKILLs of hil log (--only kills)")
+    ap.add_argument("--line-seconds", type=float, default=150.0, help="length of the line-rate run (--only line-rate)")
+    ap.add_argument("--load", type=int, default=3, help="node stand-ins (1 kHz loops, SCHED_FIFO 80 if allowed)")
+    ap.add_argument("--duty", type=float, default=0.25, help="busy fraction of each stand-in's 1 ms period")
+    ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    frames = make_frames(args.frames)
     tmp = Path(tempfile.mkdtemp(prefix="bench-logger-"))
     out: dict = {"host": os.uname().nodename, "cpus": os.cpu_count(), "python": sys.version.split()[0],
                  "loadavg_1min_at_start": os.getloadavg()[0]}
     try:
+        if args.only == "kills":
+            out["kills"] = bench_kills(args.kills, RIG_RATE_HZ, tmp, load=args.load, duty=args.duty, flush_s=1.0,
+                                       seed=args.seed)
+            print("kills:", json.dumps({k: v for k, v in out["kills"].items() if k != "kills"}, indent=1))
+            return _done(out, args, tmp)
+        if args.only == "line-rate":
+            out["line_rate"] = bench_line_rate(args.line_seconds, RIG_RATE_HZ, tmp, load=args.load, duty=args.duty)
+            print("line rate:", json.dumps({k: v for k, v in out["line_rate"].items() if k != "rss_samples"},
+                                           indent=1))
+            return _done(out, args, tmp)
+        frames = make_frames(args.frames)
         out["writer"] = bench_writer(frames, tmp)
         print("writer:", json.dumps(out["writer"], indent=1))
         out["virtual"] = bench_virtual(frames, tmp)
@@ -340,8 +536,14 @@ def main() -> int:
         print("embedded:", json.dumps(r, indent=1))
         out["reader"] = bench_reader(frames, tmp, args.read_repeat)
         print("reader:", json.dumps(out["reader"], indent=1))
-    finally:
+    except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return _done(out, args, tmp)
+
+
+def _done(out: dict, args, tmp: Path) -> int:
+    shutil.rmtree(tmp, ignore_errors=True)
     out["loadavg_1min_at_end"] = os.getloadavg()[0]
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))

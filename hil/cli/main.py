@@ -18,7 +18,7 @@ from hil.errors import HilError
 
 #: Subcommand modules under ``hil.cli``, in the order ``hil --help`` lists them.
 COMMANDS: tuple[str, ...] = ("sim", "sweep", "design", "run", "plant", "ecu", "gateway", "log", "decode", "export", "replay",
-                             "doctor", "report", "check", "resim")
+                             "doctor", "report", "check", "resim", "recover")
 
 
 def build_parser() -> argparse.ArgumentParser:

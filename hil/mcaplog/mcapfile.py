@@ -131,19 +131,20 @@ class McapWriter:
         return len(self._chunk)
 
     # -- records --------------------------------------------------------------------------
-    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
-        """Write a schema record now; returns its id (1, 2, ...)."""
+    def register_schema(self, name: str, encoding: str, data: bytes, schema_id: int | None = None) -> int:
+        """Write a schema record now; returns its id (1, 2, ..., or ``schema_id``)."""
         self._n_schemas += 1
-        sid = self._n_schemas
+        sid = self._n_schemas if schema_id is None else int(schema_id)
         rec = _record(_OP_SCHEMA, struct.pack("<H", sid) + _s(name) + _s(encoding)
                       + struct.pack("<I", len(data)) + bytes(data))
         self._schemas.append(rec)
         self._write(rec)
         return sid
 
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None) -> int:
-        """Write a channel record now; returns its id (0, 1, ...)."""
-        cid = self._n_channels
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None,
+                         channel_id: int | None = None) -> int:
+        """Write a channel record now; returns its id (0, 1, ..., or ``channel_id``)."""
+        cid = self._n_channels if channel_id is None else int(channel_id)
         self._n_channels += 1
         rec = _record(_OP_CHANNEL, struct.pack("<HH", cid, schema_id) + _s(topic) + _s(message_encoding)
                       + _map(metadata or {}))
