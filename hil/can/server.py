@@ -247,6 +247,13 @@ class EmbeddedBusServer:
             self._thread.join(timeout_s)
             self._thread = None
             self._broker = None
+        if self._ready.is_set() and self.final_stats is not None:
+            st = self.final_stats
+            abnormal = (st.get("rejected_total") or st.get("auth_failures") or st.get("hello_failures")
+                        or st.get("clients_cut_off") or st.get("slow_clients_dropped"))
+            # one line, JSON: what a run's summary can take over (and the forgery benchmark reads)
+            logger.log(logging.INFO if abnormal else logging.DEBUG, "embedded bus broker stopped: %s",
+                       json.dumps({k: v for k, v in st.items() if k != "clients"}, separators=(",", ":")))
         self._ready.clear()
 
     def __enter__(self) -> "EmbeddedBusServer":
