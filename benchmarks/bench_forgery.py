@@ -51,7 +51,15 @@ sys.path.insert(0, str(ROOT))
 from hil.can import auth  # noqa: E402
 from hil.can import wire as W  # noqa: E402
 
-SCENARIO = ROOT / "rig" / "scenarios" / "slc_cdob_pid_0p1.toml"
+SCENARIO = ROOT / "rig" / "scenarios" / "dlc_cdob_pid_0p1.toml"
+
+
+def _injector_priority() -> None:
+    """SCHED_FIFO 50 where permitted (below the rig's 60-85): the injection happens during the run, not after it."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    except (OSError, AttributeError):
+        pass
 
 
 def _connect(address: str) -> socket.socket:
@@ -69,11 +77,13 @@ def _rec(arb: int, data: bytes, flags: int = 0, dlc: int | None = None) -> bytes
 def unauthenticated(address: str, n_frames: int, per_conn: int, out) -> None:
     from hil.can.codec import E2EEncoder, load_dbc
 
+    _injector_priority()
     enc = E2EEncoder(load_dbc())
     frames = [enc.encode("STEERING_CMD", {"MODE": 1, "DELTA_F": 0.3, "DELTA_F_RATE": 0.0, "STEP": i}) for i in range(50)]
     frames += [enc.encode("RIG_CONTROL", {"COMMAND": 3, "FRESHNESS": i, "MAC": 0}) for i in range(50)]
     payload = b"".join(_rec(m.arbitration_id, bytes(m.data)) for m in frames)
     sent = conns = 0
+    t_start = time.monotonic()
     while sent < n_frames:
         k = min(per_conn, n_frames - sent)
         blob = (payload * (k // len(frames) + 1))[: k * (W.HEADER_SIZE + 8)]
@@ -89,12 +99,14 @@ def unauthenticated(address: str, n_frames: int, per_conn: int, out) -> None:
             pass
         sent += k
         conns += 1
-    out.put(("unauthenticated", {"frames": sent, "connections": conns}))
+    out.put(("unauthenticated", {"elapsed_s": time.monotonic() - t_start, "frames": sent, "connections": conns}))
 
 
-def garbage(address: str, n_frames: int, per_conn: int, cut_conns: int, max_rejects: int, out) -> None:
+def garbage(address: str, key_file: str, n_frames: int, per_conn: int, cut_conns: int, max_rejects: int,
+            out) -> None:
     from hil.can.embedded import EmbeddedBus
 
+    _injector_priority()
     rng = random.Random(5)
     kinds = {
         "oversize": lambda: _rec(0x100, bytes(rng.randint(65, 255)), dlc=8),
@@ -104,18 +116,29 @@ def garbage(address: str, n_frames: int, per_conn: int, cut_conns: int, max_reje
         "bad_id": lambda: _rec(0x800 + rng.getrandbits(10), bytes(8)),
     }
     sent = {k: 0 for k in kinds}
+    pool_names = [rng.choice(list(kinds)) for _ in range(max_rejects + 50)]
+    pool = [kinds[n]() for n in pool_names]  # built once: the injection is limited by the sockets, not Python
     total = conns = 0
+    t_start = time.monotonic()
     for c in range(10**9):
         if total >= n_frames:
             break
         over = c < cut_conns
         k = max_rejects + 50 if over else min(per_conn, n_frames - total)
-        bus = EmbeddedBus("vcan0" if c % 2 else "vcan1", address=address)
+        try:
+            bus = EmbeddedBus("vcan0" if c % 2 else "vcan1", address=address, key_file=key_file)
+        except Exception:  # noqa: BLE001 - the run (and its broker) ended first
+            break
         sock = bus._sock  # the benchmark writes raw records on an admitted connection on purpose
-        names = [rng.choice(list(kinds)) for _ in range(k)]
-        blob = b"".join(kinds[n]() for n in names)
+        off = rng.randrange(0, 50)
+        names = (pool_names[off:] + pool_names[:off])[:k]
+        blob = b"".join((pool[off:] + pool[:off])[:k])
         try:
             sock.sendall(blob)
+            sock.shutdown(socket.SHUT_WR)  # EOF after the records: the broker reads them all, then closes
+            sock.settimeout(10)
+            while sock.recv(65536):  # what the broker forwards to us meanwhile (the run's frames)
+                pass
         except OSError:
             pass
         counted = names[:max_rejects] if over else names
@@ -123,42 +146,49 @@ def garbage(address: str, n_frames: int, per_conn: int, cut_conns: int, max_reje
             sent[n] += 1
         total += len(counted)
         conns += 1
-        time.sleep(0.02)
         bus.shutdown()
-    out.put(("garbage", {"frames": total, "by_reason": sent, "connections": conns, "cut_off_connections": cut_conns}))
+    out.put(("garbage", {"elapsed_s": time.monotonic() - t_start, "ended_before_the_run": total >= n_frames,
+                         "frames": total, "by_reason": sent, "connections": conns, "cut_off_connections": cut_conns}))
 
 
-def forged(address: str, n_frames: int, seconds: float, out) -> None:
+def forged(address: str, key_file: str, n_frames: int, seconds: float, out) -> None:
     from hil.can.codec import E2EEncoder, load_dbc
     from hil.can.embedded import EmbeddedBus
 
+    _injector_priority()
     db = load_dbc()
     rng = random.Random(9)
-    buses = {seg: EmbeddedBus(seg, address=address) for seg in ("vcan0", "vcan1")}
+    buses = {seg: EmbeddedBus(seg, address=address, key_file=key_file) for seg in ("vcan0", "vcan1")}
     encs = {seg: E2EEncoder(db) for seg in buses}
+    pool = {seg: [encs[seg].encode("RIG_CONTROL", {"COMMAND": rng.choice([2, 3]), "FRESHNESS": rng.getrandbits(16),
+                                                   "MAC": rng.getrandbits(32)}) for _ in range(3000)]
+            for seg in buses}
     heard = []
     sent = {"vcan0": 0, "vcan1": 0}
     replays = 0
     t0 = time.monotonic()
     i = 0
-    while i < n_frames:
-        seg = "vcan1" if i % 2 else "vcan0"
-        bus = buses[seg]
-        msg = bus.recv(0)
-        while msg is not None:
-            if msg.arbitration_id == 0x010 and len(heard) < 1000:
+    t_listen = time.monotonic() + 1.0  # hear some authentic RIG_CONTROL to replay, then only send
+    while time.monotonic() < t_listen:
+        for bus in buses.values():
+            msg = bus.recv(0.01)
+            if msg is not None and msg.arbitration_id == 0x010:
                 heard.append(msg)
-            msg = bus.recv(0)
+    t0 = time.monotonic()
+    while i < n_frames:
+        seg = "vcan1" if (i // 200) % 2 else "vcan0"
+        bus = buses[seg]
         batch = []
         for _ in range(200):
             if heard and rng.random() < 0.1:
                 batch.append(rng.choice(heard))
                 replays += 1
             else:
-                batch.append(encs[seg].encode("RIG_CONTROL", {"COMMAND": rng.choice([2, 3]),
-                                                              "FRESHNESS": rng.getrandbits(16),
-                                                              "MAC": rng.getrandbits(32)}))
-        bus.send_many(batch)
+                batch.append(rng.choice(pool[seg]))
+        try:
+            bus.send_many(batch)
+        except Exception:  # noqa: BLE001 - the run (and its broker) ended first
+            break
         sent[seg] += len(batch)
         i += len(batch)
         due = t0 + seconds * i / n_frames
@@ -167,15 +197,15 @@ def forged(address: str, n_frames: int, seconds: float, out) -> None:
             time.sleep(wait)
     for b in buses.values():
         b.shutdown()
-    out.put(("forged", {"frames": i, "by_segment": sent, "replays": replays}))
+    out.put(("forged", {"elapsed_s": time.monotonic() - t0, "frames": i, "by_segment": sent, "replays": replays,
+                        "heard_authentic": len(heard), "ended_before_the_run": i >= n_frames}))
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1_000_000, help="frames injected in all")
     ap.add_argument("--per-connection", type=int, default=900)
-    ap.add_argument("--seconds", type=float, default=12.0, help="spread the forged frames over this long")
-    ap.add_argument("--duration", type=float, default=25.0, help="length of the hil run [s]")
+    ap.add_argument("--seconds", type=float, default=20.0, help="spread the forged frames over this long")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-forgery-"))
@@ -183,8 +213,11 @@ def main() -> int:
     auth.write_key_file(key)
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
                **{auth.KEY_FILE_ENV: str(key)})
-    cmd = [sys.executable, "-m", "hil.cli.main", "run", str(SCENARIO), "--out", str(tmp), "--name", "forgery",
-           "--no-plots", "--no-progress", "--duration", repr(args.duration)]
+    # the paper's double lane change at 4 m/s instead of 10: a ~40 s run that the injection fits in
+    scenario = tmp / "dlc_4mps.toml"
+    scenario.write_text(SCENARIO.read_text().replace("speed_mps = 10.0", "speed_mps = 4.0"))
+    cmd = [sys.executable, "-m", "hil.cli.main", "run", str(scenario), "--out", str(tmp), "--name", "forgery",
+           "--no-plots", "--no-progress"]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=tmp)
     address, lines = None, []
     while address is None:
@@ -207,13 +240,16 @@ def main() -> int:
     q = ctx.Queue()
     t0 = time.monotonic()
     procs = [ctx.Process(target=unauthenticated, args=(address, share["unauthenticated"], args.per_connection, q)),
-             ctx.Process(target=garbage, args=(address, share["garbage"], args.per_connection, 5, 1000, q)),
-             ctx.Process(target=forged, args=(address, share["forged"], args.seconds, q))]
+             ctx.Process(target=garbage, args=(address, str(key), share["garbage"], args.per_connection, 5, 1000, q)),
+             ctx.Process(target=forged, args=(address, str(key), share["forged"], args.seconds, q))]
     for p in procs:
         p.start()
     results = {}
     for _ in procs:
-        name, r = q.get(timeout=600)
+        try:
+            name, r = q.get(timeout=300)
+        except Exception:  # noqa: BLE001 - an injector died: report what there is
+            break
         results[name] = r
     for p in procs:
         p.join(30)
@@ -230,11 +266,23 @@ def main() -> int:
             broker = json.loads(m.group(1))
     node_rejects = {n: d.get("stats", {}).get("control_rejects") for n, d in nodes.items()}
     node_foreign = {n: d.get("stats", {}).get("foreign_commands") for n, d in nodes.items()}
+    node_accepted = {n: d.get("stats", {}).get("control_accepted") for n, d in nodes.items()}
+    gw = json.loads((run_dir / "nodes" / "gateway.json").read_text()).get("gateway", {})
+    # RIG_CONTROL frames on each segment that were not the forger's: the orchestrator's authentic ones
+    # (the gateway sees every RIG_CONTROL of both segments; not_forwarded counts nothing else it receives)
+    forged_seg = results.get("forged", {}).get("by_segment", {})
+    authentic = {"ecu": gw.get("fwd", {}).get("not_forwarded", 0) - forged_seg.get("vcan0", 0),
+                 "plant": gw.get("back", {}).get("not_forwarded", 0) - forged_seg.get("vcan1", 0)}
     out = {
         "frames_injected": sum(r["frames"] for r in results.values()), "inject_seconds": inject_s,
         "injectors": results, "run_exit_code": proc.returncode, "run_status": summary.get("status"),
+        "run_wall_s": summary.get("wall_s"), "run_message": summary.get("message"),
+        "max_abs_ey_m": summary.get("max_abs_ey_m"), "failsafe": summary.get("failsafe"),
+        "logger_dropped": summary.get("logger", {}).get("dropped") if isinstance(summary.get("logger"), dict) else None,
         "processes": summary.get("processes"), "broker": broker,
         "node_control_rejects": node_rejects, "node_foreign_commands": node_foreign,
+        "node_control_accepted": node_accepted, "authentic_rig_control_seen_by_the_gateway": authentic,
+        "node_exit_reasons": {n: d.get("exit_reason") for n, d in nodes.items()},
         "node_failsafe": {n: d.get("stats", {}).get("failsafe_reason") for n, d in nodes.items()},
         "stderr_tail": stderr.strip().splitlines()[-5:],
     }

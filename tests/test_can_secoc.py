@@ -38,7 +38,7 @@ def test_authentic_frames_verify_in_order_and_each_only_once():
         assert ver.verify(bytes(frame.data), v["FRESHNESS"], v["MAC"]) is None
     for frame, v in frames:  # replays: the freshness has moved on
         assert ver.verify(bytes(frame.data), v["FRESHNESS"], v["MAC"]) == "stale_freshness"
-    assert ver.rejects == {"bad_mac": 0, "stale_freshness": 5} and ver.freshness == 5
+    assert ver.rejects == {"bad_mac": 0, "stale_freshness": 5} and ver.freshness == 5 and ver.accepted == 5
 
 
 def test_every_bit_flip_of_the_authenticated_fields_and_another_key_fail():
@@ -55,6 +55,20 @@ def test_every_bit_flip_of_the_authenticated_fields_and_another_key_fail():
     assert other.verify(data, v["FRESHNESS"], v["MAC"]) == "bad_mac"
     by_id = SecOCVerifier(DB, control_key(run_id=7))
     assert by_id.verify(data, v["FRESHNESS"], v["MAC"]) == "bad_mac"
+
+
+def test_a_frame_of_one_segment_replayed_on_the_other_fails_its_mac():
+    # per-segment keys: the other segment's frame may be fresher than the last one here
+    enc = E2EEncoder(DB)
+    ecu_signer = SecOCSigner(DB, control_key(SECRET, segment="ecu"))
+    plant_signer = SecOCSigner(DB, control_key(SECRET, segment="plant"))
+    plant = SecOCVerifier(DB, control_key(SECRET, segment="plant"))
+    frame, v = signed(enc, plant_signer, 1)
+    assert plant.verify(bytes(frame.data), v["FRESHNESS"], v["MAC"]) is None
+    for _ in range(3):
+        frame, v = signed(enc, ecu_signer, 2)  # FV 1, 2, 3 on the ECU segment: 2 and 3 are fresh here
+        assert plant.verify(bytes(frame.data), v["FRESHNESS"], v["MAC"]) == "bad_mac" or v["FRESHNESS"] == 1
+    assert plant.accepted == 1
 
 
 def test_freshness_rebuilds_across_the_16_bit_wrap_within_the_window():

@@ -13,9 +13,15 @@ enums
 bus
     Bus specs (``socketcan:vcan0``, ``virtual:NAME``, ``embedded:NAME``,
     ``auto:vcan0``) and :func:`open_bus`.
+secoc
+    SecOC-style MAC and freshness on ``RIG_CONTROL`` (:class:`SecOCSigner`, :class:`SecOCVerifier`).
+auth
+    The run's secret (key file, ``HIL_BUS_KEY_FILE``/``HIL_BUS_KEY_FD``), derived keys, the broker handshake.
 embedded
-    The embedded cross-process bus (:class:`EmbeddedBusServer`, :class:`EmbeddedBus`)
-    for machines without SocketCAN.
+    The embedded cross-process bus for machines without SocketCAN: the client
+    :class:`EmbeddedBus`; by job, :mod:`~hil.can.wire` (records, validity, hello),
+    :mod:`~hil.can.broker` (the broker's loop), :mod:`~hil.can.server`
+    (:class:`EmbeddedBusServer`) and :mod:`~hil.can.broker_cli` (its process).
 
 See docs/can.md for the frame table and the design.
 """

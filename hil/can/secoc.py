@@ -13,22 +13,23 @@ MAC
     ``MAC = HMAC-SHA256(K, DataID_be16 | authentic | FV_be64)[:4]`` read as a
     big-endian uint32, with ``K = derive_key(secret, "secoc")``
     (:mod:`hil.can.auth`), ``DataID`` the message's ``HilE2EDataID``,
-    ``authentic`` the 8-byte payload with the ``CRC8``, ``COUNTER``,
+    (``derive_key(secret, "secoc " + segment)`` per segment), ``authentic`` the 8-byte payload with the ``CRC8``, ``COUNTER``,
     ``FRESHNESS`` and ``MAC`` bits zeroed (so the MAC covers every other
     signal, whatever the layout), and ``FV`` the full 64-bit freshness value.
     32 bits: a forger's chance per frame is 2^-32 (one success expected in
     about 136 years at one forged frame per millisecond).
 Freshness
-    The sender counts every ``RIG_CONTROL`` frame it sends, over both
-    segments: ``FV = 1, 2, ...`` (64 bits, never wrapping in a run), and sends
-    its low 16 bits. A receiver keeps the last full value it accepted, ``L``
+    The sender counts the ``RIG_CONTROL`` frames it sends on each segment:
+    ``FV = 1, 2, ...`` (64 bits, never wrapping in a run), and sends its low
+    16 bits. Each segment has its own key (``control_key(..., segment=)``), so a
+    frame of one segment replayed on the other fails its MAC. A receiver keeps the last full value it accepted, ``L``
     (0 at the start), rebuilds the received one as the smallest value above
     ``L`` with those low bits, and accepts the frame only if that value is at
     most :data:`ACCEPT_WINDOW` above ``L`` and the MAC matches; then ``L``
     becomes it. A replayed frame rebuilds to ``L + 65536``-ish and fails the
     window (``stale_freshness``); a forged one fails the MAC (``bad_mac``).
-    The window allows the frames of the other segment and a few lost ones in
-    between (the orchestrator sends about 20 per second in all).
+    The window allows frames lost in between (the orchestrator sends about 10
+    per second per segment).
 No key
     The sender puts ``MAC = 0`` (and still counts ``FRESHNESS``); a node
     without a key accepts any ``RIG_CONTROL`` (hand use, docker compose).
@@ -65,12 +66,17 @@ REJECT_REASONS = ("bad_mac", "stale_freshness")
 _FV_MOD = 1 << FRESHNESS_BITS
 
 
-def control_key(secret: bytes | None = None, run_id: int | None = None) -> bytes | None:
-    """The MAC key of ``RIG_CONTROL``: from the run's secret, else (binding only) from a run id, else ``None``."""
+def control_key(secret: bytes | None = None, run_id: int | None = None, segment: str | None = None) -> bytes | None:
+    """The MAC key of ``RIG_CONTROL``: from the run's secret, else (binding only) from a run id, else ``None``.
+
+    ``segment`` (``"ecu"``, ``"plant"``) gives each segment its own key, so that a frame sent on one
+    segment cannot be replayed on the other (where its freshness could still be new).
+    """
+    purpose = "secoc" if segment is None else f"secoc {segment}"
     if secret:
-        return derive_key(secret, "secoc")
+        return derive_key(secret, purpose)
     if run_id is not None:
-        return derive_key(b"hil run id " + int(run_id).to_bytes(8, "big", signed=False), "secoc")
+        return derive_key(b"hil run id " + int(run_id).to_bytes(8, "big", signed=False), purpose)
     return None
 
 
@@ -154,6 +160,8 @@ class SecOCVerifier(_Secured):
         self.window = int(window)
         self.freshness = 0
         self.rejects = {r: 0 for r in REJECT_REASONS}
+        #: Frames that verified.
+        self.accepted = 0
 
     def verify_frame(self, payload: bytes) -> str | None:
         """:meth:`verify` on a received payload (its ``FRESHNESS`` and ``MAC`` read from it); ``bad_mac`` if it does not decode."""
@@ -180,6 +188,7 @@ class SecOCVerifier(_Secured):
             reason = "bad_mac"
         else:
             self.freshness = fv
+            self.accepted += 1
             return None
         self.rejects[reason] += 1
         return reason

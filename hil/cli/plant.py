@@ -95,7 +95,7 @@ def run_node(args: argparse.Namespace, name: str) -> int:
     from hil.can.auth import load_secret
     from hil.can.secoc import control_key
 
-    key = control_key(load_secret(), args.run_id)
+    key = control_key(load_secret(), args.run_id, segment=name)  # the plant on the plant segment, the ECU on the ECU's
     if name == "plant":
         from hil.rig.plant import PlantNode
 

@@ -116,6 +116,8 @@ class NodeStats:
         (a forgery, a replay, or a command of another run).
     control_rejects
         The same by reason (:data:`hil.can.secoc.REJECT_REASONS`).
+    control_accepted
+        ``RIG_CONTROL`` frames whose MAC and freshness verified (0 without a key).
     foreign_sender_frames
         Frames with the node's own transmit IDs that it did not send, by message name.
     resets_refused
@@ -142,6 +144,7 @@ class NodeStats:
     sync_mismatches: int = 0
     foreign_commands: int = 0
     control_rejects: dict = field(default_factory=dict)
+    control_accepted: int = 0
     foreign_sender_frames: dict = field(default_factory=dict)
     resets_refused: int = 0
 
@@ -479,6 +482,7 @@ class RigNode:
             sync_mismatches=self._sync_mismatches,
             foreign_commands=self._foreign_commands,
             control_rejects=dict(self._secoc.rejects) if self._secoc is not None else {},
+            control_accepted=self._secoc.accepted if self._secoc is not None else 0,
             foreign_sender_frames=dict(self._foreign_sender),
             resets_refused=self._resets_refused,
             **extra,

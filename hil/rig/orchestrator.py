@@ -323,7 +323,8 @@ class _Monitor:
         self.buses = buses
         self.db = db
         self.encoders = {seg: E2EEncoder(db, clip=True) for seg in buses}
-        self.signer = SecOCSigner(db, control_key(load_secret(), run_id))  # the nodes' key (hil.cli.plant)
+        secret = load_secret()  # the nodes' keys (hil.cli.plant): one per segment
+        self.signers = {seg: SecOCSigner(db, control_key(secret, run_id, segment=seg)) for seg in buses}
         self.run_id, self.scenario_id, self.n_steps = run_id, scenario_id, n_steps
         self.ids = {db.get_message_by_name(n).frame_id: db.get_message_by_name(n)
                     for n in ("PATH_PROGRESS", "PLANT_STATUS", "ECU_STATUS", "GATEWAY_STATUS")}
@@ -341,7 +342,7 @@ class _Monitor:
 
         self.command = command
         for seg in order:
-            frame = self.encoders[seg].encode("RIG_CONTROL", self.signer.sign({"COMMAND": int(command)}))
+            frame = self.encoders[seg].encode("RIG_CONTROL", self.signers[seg].sign({"COMMAND": int(command)}))
             try:
                 self.buses[seg].send(frame)
             except Exception as exc:  # noqa: BLE001 - the broker gone is reported by the caller
