@@ -164,12 +164,13 @@ def forged(address: str, key_file: str, n_frames: int, seconds: float, out) -> N
                                                    "MAC": rng.getrandbits(32)}) for _ in range(3000)]
             for seg in buses}
     heard = []
+    errors: list = []
     sent = {"vcan0": 0, "vcan1": 0}
     replays = 0
     t0 = time.monotonic()
     i = 0
-    t_listen = time.monotonic() + 1.0  # hear some authentic RIG_CONTROL to replay, then only send
-    while time.monotonic() < t_listen:
+    t_listen = time.monotonic() + 3.0  # hear some authentic RIG_CONTROL to replay, then only send
+    while time.monotonic() < t_listen and len(heard) < 4:
         for bus in buses.values():
             msg = bus.recv(0.01)
             if msg is not None and msg.arbitration_id == 0x010:
@@ -187,8 +188,13 @@ def forged(address: str, key_file: str, n_frames: int, seconds: float, out) -> N
                 batch.append(rng.choice(pool[seg]))
         try:
             bus.send_many(batch)
-        except Exception:  # noqa: BLE001 - the run (and its broker) ended first
-            break
+        except Exception as exc:  # noqa: BLE001 - note it, join again (the run may have ended: then stop)
+            errors.append(str(exc)[:200])
+            try:
+                buses[seg] = EmbeddedBus(seg, address=address, key_file=key_file)
+            except Exception:  # noqa: BLE001 - the broker is gone: the run ended
+                break
+            continue
         sent[seg] += len(batch)
         i += len(batch)
         due = t0 + seconds * i / n_frames
@@ -198,7 +204,8 @@ def forged(address: str, key_file: str, n_frames: int, seconds: float, out) -> N
     for b in buses.values():
         b.shutdown()
     out.put(("forged", {"elapsed_s": time.monotonic() - t0, "frames": i, "by_segment": sent, "replays": replays,
-                        "heard_authentic": len(heard), "ended_before_the_run": i >= n_frames}))
+                        "heard_authentic": len(heard), "ended_before_the_run": i >= n_frames,
+                        "send_errors": errors[:5], "send_error_count": len(errors)}))
 
 
 def main() -> int:
