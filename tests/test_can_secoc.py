@@ -9,7 +9,7 @@ from hil.can.codec import E2EEncoder, decode_payload, load_dbc
 from hil.can.enums import FailsafeReason, NodeState
 from hil.can.secoc import ACCEPT_WINDOW, MAC_BITS, SecOCSigner, SecOCVerifier, control_key
 from hil.paths import get_path
-from hil.rig.config import PlantConfig
+from hil.scenario import PlantConfig, parse_scenario, plan_run
 from hil.rig.ecu import EcuNode
 from hil.rig.plant import PlantNode
 
@@ -165,7 +165,7 @@ def test_a_second_sender_of_a_nodes_own_ids_latches_foreign_sender(path):
     st = plant.stats
     assert st.foreign_sender_frames == {"TRACKING_STATE": 1} and st.frames_received == 0
 
-    ecu = EcuNode.from_scenario(_scenario(), path=path, db=DB)
+    ecu = EcuNode.from_plan(plan_run(parse_scenario({"name": "t", "path": {"maneuver": "single_lane_change"}})), db=DB)
     ecu.start()
     ecu.step(0, 0.0)
     fake = E2EEncoder(DB).encode("STEERING_CMD", {"MODE": 1, "DELTA_F": 0.3, "DELTA_F_RATE": 0.0, "STEP": 0})
@@ -173,8 +173,3 @@ def test_a_second_sender_of_a_nodes_own_ids_latches_foreign_sender(path):
     assert ecu.state == NodeState.FAILSAFE and ecu.failsafe_reason == FailsafeReason.FOREIGN_SENDER
     assert ecu.stats.foreign_sender_frames == {"STEERING_CMD": 1}
 
-
-def _scenario():
-    from hil.scenario import parse_scenario
-
-    return parse_scenario({"name": "t", "path": {"maneuver": "single_lane_change"}})
