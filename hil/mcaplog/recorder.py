@@ -13,8 +13,9 @@ few per second, what a reader needs to tell what happened), which have
 ``PRIORITY_HEADROOM`` more places. The counts reach every ``/hil/logger``
 status message (at each flush), the ``hil.summary`` metadata, ``hil log``'s
 last line and its exit status. On a stop every frame the buses had already
-delivered is still written (:meth:`FrameLogger.run`), also if that takes longer
-than the queue holds.
+delivered, and those still in flight until the bus has been quiet for
+``DRAIN_QUIET_S``, is still written (:meth:`FrameLogger.run`), also if that
+takes longer than the queue holds.
 """
 
 from __future__ import annotations
@@ -109,6 +110,10 @@ class FrameLogger:
 
     #: Most frames a receive thread still takes from its bus after the stop.
     DRAIN_MAX_FRAMES = 1_000_000
+    #: After the stop, a receive thread ends once its bus has been quiet this long [s] ...
+    DRAIN_QUIET_S = 0.25
+    #: ... or this long after the stop at most [s] (a bus that never goes quiet).
+    DRAIN_MAX_S = 5.0
 
     def _receive(self, segment: str, bus: can.BusABC) -> None:
         put, qsize, recv, timeout = self._q.put, self._q.qsize, bus.recv, self.recv_timeout_s
@@ -125,15 +130,23 @@ class FrameLogger:
                     dropped[segment] += 1
                     continue
                 put((segment, msg))
-            # Stop: take what the bus has already delivered (recv(0) never waits), so that every
-            # frame received before the stop is logged; the writer keeps draining meanwhile.
+            # Stop: take what the bus has delivered and what is still in flight (a loaded broker
+            # delivers the last frames of the nodes some time after they sent them), until the bus
+            # has been quiet for DRAIN_QUIET_S (at most DRAIN_MAX_S); the writer keeps writing meanwhile.
+            now = time.monotonic
+            quiet_until, give_up = now() + self.DRAIN_QUIET_S, now() + self.DRAIN_MAX_S
             for _ in range(self.DRAIN_MAX_FRAMES):
-                msg = recv(0)
+                msg = recv(self.DRAIN_QUIET_S / 5)
                 if msg is None:
-                    break
+                    if now() >= quiet_until or now() >= give_up:
+                        break
+                    continue
+                quiet_until = now() + self.DRAIN_QUIET_S
                 while qsize() >= limit:
                     time.sleep(0.001)
                 put((segment, msg))
+                if now() >= give_up:
+                    break
         except Exception as exc:  # the bus died (broker gone, interface down)
             put((segment, exc))
 
