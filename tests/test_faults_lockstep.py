@@ -91,7 +91,7 @@ def test_the_ecu_estimates_the_delay_the_plant_reports():
     for k in range(spec.update_every_steps * 2):
         ecu.on_frame(enc.encode("TRACKING_STATE", {"E_Y": 0.0, "DPSI_P": 0.0, "STEP": k}), k * 1e-3)
         if k % 2 == 0:  # every other step only: the ECU observes each frame once, not each step
-            ecu.on_frame(enc.encode("TRACKING_AUX", {"RHO_REF": 0.0, "CMD_COUNTER": 0, "CMD_AGE": 30, "STEP": k}),
+            ecu.on_frame(enc.encode("TRACKING_AUX", {"RHO_REF": 0.0, "CMD_SEQ": k % 128, "CMD_AGE": 30, "STEP": k}),
                          k * 1e-3)
         ecu.step(k, k * 1e-3)
     assert ecu.controller.delay_estimator.samples == spec.update_every_steps  # one sample per frame

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from hil.can.codec import E2EEncoder, decode_payload, load_dbc
+from hil.can.secoc import SecOCSigner, control_key
 from hil.can.enums import ControllerMode, FailsafeReason, NodeState
 from hil.control.factory import ControllerConfig, make_controller
 from hil.errors import ConfigError, SimulationError
@@ -78,7 +79,7 @@ def test_plant_publishes_tracking_frames_every_step_and_the_others_at_their_cycl
             assert got[0] == "PLANT_STATUS"
         ts, ta = by_name(db, frames, "TRACKING_STATE")[0], by_name(db, frames, "TRACKING_AUX")[0]
         assert ts["STEP"] == ta["STEP"] == k
-        assert (ta["CMD_AGE"], ta["CMD_COUNTER"]) == (4095, 15)  # no command yet
+        assert (ta["CMD_AGE"], ta["CMD_SEQ"]) == (511, 0)  # no command yet
         for n in got:
             counts[n] = counts.get(n, 0) + 1
     # DBC GenMsgCycleTime: 1 ms, 1 ms, 10 ms x 4, 100 ms.
@@ -98,12 +99,12 @@ def test_tracking_aux_names_the_applied_command_and_its_loop_delay(path, db):
         aux = by_name(db, frames, "TRACKING_AUX")[0]
         if n > d:
             k = n - 1 - d  # the command applied over [n-1, n] answered step k
-            assert aux["CMD_AGE"] == d and aux["CMD_COUNTER"] == k % 15
+            assert aux["CMD_AGE"] == d and aux["CMD_SEQ"] == k % 128  # the k-th command the plant accepted
             assert plant.delta_applied_rad == pytest.approx(1e-3 * k, abs=1e-5)
             for act in by_name(db, frames, "ACTUATOR_STATE"):
                 assert act["DELTA_APPLIED"] == pytest.approx(1e-3 * k, abs=1e-5) and act["STEP"] == n
         else:
-            assert aux["CMD_AGE"] == 4095 and aux["CMD_COUNTER"] == 15
+            assert aux["CMD_AGE"] == 511 and aux["CMD_SEQ"] == 0
         pending.setdefault(n + d, []).append(
             enc.encode("STEERING_CMD", {"MODE": 2, "DELTA_F": 1e-3 * n, "DELTA_F_RATE": 0.0, "STEP": n}))
         for m in pending.pop(n, []):
@@ -189,10 +190,11 @@ def test_plant_failsafe_latches_after_N_periods_without_a_command_and_ramps_to_z
         plant.on_frame(steering(enc, 0.02, step=k), k * DT)
         plant.step(k, k * DT)
     assert plant.state == NodeState.FAILSAFE and plant.delta_applied_rad == 0.0
-    # reset clears it (back to READY), start runs again from step 0 of a new run
-    plant.reset()
-    assert plant.state == NodeState.READY and plant.failsafe_reason == FailsafeReason.NONE
-    assert plant.start() and plant.stats.failsafe_events == 1
+    # a reset never clears it (only a new node object, i.e. a new run, does): refused and counted
+    assert not plant.reset()
+    assert plant.state == NodeState.FAILSAFE and plant.failsafe_reason == FailsafeReason.INPUT_TIMEOUT
+    assert not plant.start() and plant.stats.failsafe_events == 1 and plant.stats.resets_refused == 1
+    assert plant.stats.failsafe_reason == "INPUT_TIMEOUT"
 
 
 def test_plant_without_any_command_latches_after_the_startup_timeout(path, db):
@@ -302,16 +304,22 @@ def test_plant_pose_offsets_the_cg_along_the_path_normal(path, db):
 # -- state machine: RIG_CONTROL, RIG_SYNC ---------------------------------------------------------
 
 
+_SIGNERS: dict = {}
+
+
 def control(enc, command, run_id=7):
-    return enc.encode("RIG_CONTROL", {"COMMAND": command, "SCENARIO_ID": 1, "RUN_ID": run_id})
+    """A RIG_CONTROL frame signed for run ``run_id`` (one freshness counter per run and encoder)."""
+    signer = _SIGNERS.setdefault((id(enc), run_id), SecOCSigner(enc.db, control_key(run_id=run_id)))
+    return enc.encode("RIG_CONTROL", signer.sign({"COMMAND": command}))
 
 
 def test_rig_control_drives_the_state_machine_and_foreign_runs_are_ignored(path, db):
-    plant = PlantNode(path=path, speed_mps=V, db=db, run_id=7)
+    plant = PlantNode(path=path, speed_mps=V, db=db, control_key=control_key(run_id=7))
     rig = E2EEncoder(db)
     assert names(db, plant.step(0, 0.0)) == ["PLANT_STATUS"]  # READY: heartbeat only, nothing integrates
     plant.on_frame(control(rig, "START", run_id=8), 0.0)
     assert plant.state == NodeState.READY and plant.stats.foreign_commands == 1
+    assert plant.stats.control_rejects["bad_mac"] == 1
     plant.on_frame(control(rig, "START"), 0.0)
     assert plant.state == NodeState.RUNNING
     frames = plant.step(5, 0.005)  # first running slot: run step 0
@@ -432,7 +440,7 @@ def test_ecu_measured_curvature_uses_rho_ref_and_watches_it(path, db):
     for k in range(60):
         ecu.on_frame(tracking(enc, 0.0, step=k), k * DT)
         if k < 20:
-            aux = enc.encode("TRACKING_AUX", {"RHO_REF": 0.01, "CMD_COUNTER": 15, "CMD_AGE": 4095, "STEP": k})
+            aux = enc.encode("TRACKING_AUX", {"RHO_REF": 0.01, "CMD_SEQ": 0, "CMD_AGE": 511, "STEP": k})
             ecu.on_frame(aux, k * DT)
         ecu.step(k, k * DT)
         if k < 20:

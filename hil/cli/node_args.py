@@ -38,7 +38,9 @@ def add_node_arguments(p: argparse.ArgumentParser, node: str, *, phase: float, p
     p.add_argument("--timing-to", default=None, metavar="ADDR",
                    help="send loop timing to the logger at ADDR (hil log's ready line; default $HIL_TIMING_ADDRESS)")
     p.add_argument("--run-id", type=int, default=None, metavar="N",
-                   help="obey RIG_CONTROL of this RUN_ID only (default: any)")
+                   help="obey only RIG_CONTROL of this run (a MAC keyed by the id; binding, not security); the "
+                        "run's secret in $HIL_BUS_KEY_FILE/$HIL_BUS_KEY_FD, if set, keys the MAC instead "
+                        "(default: obey any)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="run length: the node stops after ceil(S/dt) run steps (default [rig].duration_s, else "
                         "path length / speed + settle_s, as the simulator)")

@@ -8,15 +8,20 @@ inputs:
 * ``STEERING_CMD.STEP`` (ECU segment, one per ECU step ``m``) is the plant step
   whose ``e_y`` the ECU used: the measurement delay of ECU step ``m`` is
   ``b(m) = m - STEP``;
-* ``TRACKING_AUX`` of plant step ``n`` (plant segment) names the command the
-  plant applied over ``[n-1, n]`` by its alive counter and its loop delay
-  ``CMD_AGE = (n - 1) - STEERING_CMD.STEP``: that identifies the command among
-  those that had *arrived on the plant segment* before (the latest arrival
-  with that ``STEP`` and counter; the arrivals are the ECU's commands in
-  order, some perhaps lost, so each is matched to its ECU step ``m``), and
-  the command delay of interval ``k = n - 1`` is ``f(k) = k - m*``. Matching
-  the arrivals rather than the sends matters when the ECU holds one ``e_y``
-  for many steps (counters repeat every 15) while the link stalls.
+* the ``STEERING_CMD`` frames on the plant segment are the commands that
+  reached the plant, in order (per-ID order), each matched to the ECU step
+  ``m`` that sent it (the first ECU command after the previous match with its
+  ``STEP`` and alive counter);
+* ``TRACKING_AUX`` of plant step ``n`` names the command the plant applied over
+  ``[n-1, n]`` by its position among the commands the plant accepted,
+  ``CMD_SEQ`` (mod 128), and its loop delay ``CMD_AGE = (n - 1) -
+  STEERING_CMD.STEP``: the plant applies commands in order, so the position
+  is the previous one plus the few read since (fewer than 128), which names
+  the arrival, hence its ECU step ``m*`` (``CMD_AGE`` must then agree with its
+  ``STEP``: a check), and the command delay of interval ``k = n - 1`` is
+  ``f(k) = k - m*``. Positions, not alive counters: after a stall the ECU may
+  send dozens of commands computed from one ``e_y``, whose counters repeat
+  every 15, and a burst of them may reach the plant between its steps.
 
 Driven by ``f`` and ``b`` (:class:`~hil.delay_stream.StreamDelay` s), the
 offline simulator steps the same controller and plant objects through the
@@ -38,12 +43,11 @@ fail-safe), the comparison stops and says why.
 
 from __future__ import annotations
 
-import bisect
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from hil.can.enums import CMD_AGE_NONE, CMD_COUNTER_NONE
+from hil.can.enums import CMD_AGE_NONE, CMD_SEQ_MODULO
 from hil.delay_stream import StreamDelay
 
 __all__ = ["AppliedDelays", "applied_delays", "AppliedComparison", "compare_applied"]
@@ -103,39 +107,42 @@ def _ecu_commands(decoded):
     return np.asarray(t, dtype=np.int64), m, np.asarray(echo16, dtype=np.int64), ctr
 
 
-def _arrivals(decoded, m_e, echo16, ctr_e):
-    """``{(STEP, COUNTER): [(arrival time, ECU step), ...]}`` of the commands that reached the plant segment.
+def _arrivals(decoded, m_e, echo16, ctr_e) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The commands that reached the plant segment, in order: ``(STEP, ECU step m)`` each, and whether all matched.
 
     The arrivals are a subsequence of the ECU's commands (per-ID order; the link may lose some), so
-    each is the first ECU command after the previous match with its ``STEP`` and counter.
+    each is the first ECU command after the previous match with its ``STEP`` and alive counter.
+    Matching stops at an arrival the ECU segment's log lacks (the logger missed it).
     """
-    t_a, echo_a = decoded.signal("STEERING_CMD", "STEP", "plant")
+    _, echo_a = decoded.signal("STEERING_CMD", "STEP", "plant")
     _, ctr_a = decoded.signal("STEERING_CMD", "COUNTER", "plant")
     sent = list(zip(echo16.tolist(), ctr_e.tolist()))
-    index: dict[tuple[int, int], list[tuple[int, int]]] = {}
-    unmatched = None
+    steps, ms = [], []
     i, n = 0, len(sent)
-    for ta, key in zip(np.asarray(t_a).tolist(), zip(np.asarray(echo_a).tolist(), np.asarray(ctr_a).tolist())):
+    for key in zip(np.asarray(echo_a).tolist(), np.asarray(ctr_a).tolist()):
         key = (int(key[0]), int(key[1]))
-        j = i
-        while j < n and sent[j] != key:
-            j += 1
-        if j == n:  # not in the ECU segment's log (the logger missed it): skip it, keep matching the rest
-            unmatched = unmatched or key
-            continue
-        index.setdefault(key, []).append((int(ta), int(m_e[j])))
-        i = j + 1
-    return index, unmatched
+        while i < n and sent[i] != key:
+            i += 1
+        if i == n:
+            return np.asarray(steps, dtype=np.int64), np.asarray(ms, dtype=np.int64), False
+        steps.append(key[0])
+        ms.append(int(m_e[i]))
+        i += 1
+    return np.asarray(steps, dtype=np.int64), np.asarray(ms, dtype=np.int64), True
 
 
-def applied_delays(decoded, n_steps: int) -> AppliedDelays:
-    """Reconstruct the run's per-step delays from its decoded log (see the module docstring)."""
+def applied_delays(decoded, n_steps: int, *, link_loss: bool = False) -> AppliedDelays:
+    """Reconstruct the run's per-step delays from its decoded log (see the module docstring).
+
+    ``link_loss``: the gateway may drop commands (a loss model). Without one, a command that
+    reached the plant is on the plant segment's log unless the logger dropped it, and positions
+    past such a gap cannot be named: the comparison stops there.
+    """
     notes: list[str] = []
     t_e, m_e, echo16, ctr_e = _ecu_commands(decoded)
     back = np.zeros(max(n_steps, 1), dtype=np.int64)
     m_known = m_e[m_e < back.size]
-    b = np.mod(m_known - echo16[: m_known.size], _WRAP)
-    back[m_known] = b
+    back[m_known] = np.mod(m_known - echo16[: m_known.size], _WRAP)
     if m_e.size == 0:
         return AppliedDelays(np.arange(n_steps) + 1, back, 0, ("no STEERING_CMD on the ECU segment",))
     exact_ecu = int(m_e[-1]) + 1  # ECU steps whose input the log names (ECU step index)
@@ -143,45 +150,47 @@ def applied_delays(decoded, n_steps: int) -> AppliedDelays:
     if gaps.size:
         exact_ecu = int(m_e[gaps[0]]) + 1
         notes.append(f"STEERING_CMD frames missing from the ECU segment's log after ECU step {int(m_e[gaps[0]])}")
-    exact = n_steps  # plant intervals whose command the log names
-    index, unmatched = _arrivals(decoded, m_e, echo16, ctr_e)
-    if unmatched is not None:
-        notes.append(f"a STEERING_CMD that reached the plant segment (STEP {unmatched[0]}, counter {unmatched[1]}) is "
-                     f"missing from the ECU segment's log")
-    t_p, step16 = decoded.signal("TRACKING_AUX", "STEP", "plant")
-    _, ctr_p = decoded.signal("TRACKING_AUX", "CMD_COUNTER", "plant")
+    arr_step, arr_m, complete = _arrivals(decoded, m_e, echo16, ctr_e)
+    if not complete:
+        notes.append(f"a STEERING_CMD that reached the plant segment is missing from the ECU segment's log "
+                     f"(after arrival {arr_m.size})")
+    if not link_loss and arr_m.size > 1 and np.any(np.diff(arr_m) != 1):
+        cut = int(np.argmax(np.diff(arr_m) != 1)) + 1
+        notes.append(f"STEERING_CMD frames missing from the plant segment's log after arrival {cut}")
+        arr_step, arr_m = arr_step[:cut], arr_m[:cut]
+    fwd, exact = _forward(decoded, n_steps, arr_step, arr_m, notes)
+    return _aligned(fwd, back[:n_steps], exact, exact_ecu, notes)
+
+
+def _forward(decoded, n_steps: int, arr_step: np.ndarray, arr_m: np.ndarray, notes: list) -> tuple[np.ndarray, int]:
+    """Per plant interval, the age of the command applied (from ``TRACKING_AUX``), and how far the log names it."""
+    _, step16 = decoded.signal("TRACKING_AUX", "STEP", "plant")
+    _, seq_p = decoded.signal("TRACKING_AUX", "CMD_SEQ", "plant")
     _, age_p = decoded.signal("TRACKING_AUX", "CMD_AGE", "plant")
-    n_p = _unwrap(step16)
     fwd = np.arange(n_steps, dtype=np.int64) + 1
-    last_k, applied = -1, None
-    for tn, n, c, a in zip(np.asarray(t_p).tolist(), n_p.tolist(), np.asarray(ctr_p).tolist(),
-                           np.asarray(age_p).tolist()):
+    last_k, pos = -1, None
+    for n, seq, a in zip(_unwrap(step16).tolist(), np.asarray(seq_p).tolist(), np.asarray(age_p).tolist()):
         k = n - 1
         if k < 0 or k >= n_steps:
             continue
         if k != last_k + 1:
-            exact = min(exact, last_k + 1)
             notes.append(f"TRACKING_AUX of plant step {last_k + 2} missing from the plant segment's log")
-            break
+            return fwd, last_k + 1
         last_k = k
-        if int(a) >= CMD_AGE_NONE or int(c) == CMD_COUNTER_NONE:
-            if applied is not None:  # a command was applied before: fail-safe, or a delay too long to say
-                exact = min(exact, k)
+        if int(a) >= CMD_AGE_NONE:
+            if pos is not None:  # a command was applied before: fail-safe, or a delay too long to say
                 notes.append(f"plant step {n}: the plant applied no named command (fail-safe, or a loop delay "
                              f">= {CMD_AGE_NONE} steps)")
-                break
+                return fwd, k
             continue
-        cands = index.get((int((k - int(a)) % _WRAP), int(c)), [])
-        i = bisect.bisect_right(cands, (tn, np.iinfo(np.int64).max)) - 1
-        if i < 0:
-            exact = min(exact, k)
-            notes.append(f"plant step {n}: its command (STEP {(k - int(a)) % _WRAP}, counter {c}) had not arrived on "
-                         f"the plant segment by the log")
-            break
-        applied = cands[i][1]
-        fwd[k] = k - applied
-    exact = min(exact, last_k + 1)
-    return _aligned(fwd, back[:n_steps], exact, exact_ecu, notes)
+        base = 0 if pos is None else pos
+        pos = base + (int(seq) - base) % CMD_SEQ_MODULO
+        if pos >= arr_m.size or arr_step[pos] != (k - int(a)) % _WRAP:
+            notes.append(f"plant step {n}: its command (position {pos}, STEP {(k - int(a)) % _WRAP}) is not the "
+                         f"plant segment log's" + (" (log incomplete)" if pos >= arr_m.size else ""))
+            return fwd, k
+        fwd[k] = k - int(arr_m[pos])
+    return fwd, last_k + 1
 
 
 def _aligned(fwd: np.ndarray, back: np.ndarray, exact_plant: int, exact_ecu: int, notes: list[str]) -> AppliedDelays:
@@ -197,6 +206,8 @@ def _aligned(fwd: np.ndarray, back: np.ndarray, exact_plant: int, exact_ecu: int
     if np.any(fwd_k[:exact] < 0) or np.any(back_k[:exact] < 0):
         notes.append("a command applied before the ECU step that computed it: the log's steps do not line up")
         exact = 0
+    # beyond what the log determines the delays are not compared: any valid ones (the initial value)
+    fwd_k[exact:], back_k[exact:] = k[exact:] + 1, k[exact:] + 1
     return AppliedDelays(fwd_steps=fwd_k, back_steps=back_k, exact_steps=int(exact), notes=tuple(notes),
                          ecu_lag_steps=s)
 
@@ -234,7 +245,7 @@ def compare_applied(plan, decoded, rig_steps: np.ndarray, rig_ey: np.ndarray) ->
     from hil.can.codec import dbc_quantizer
     from hil.sim.scenario_run import run_spec, simulate_scenario
 
-    applied = applied_delays(decoded, plan.n_steps)
+    applied = applied_delays(decoded, plan.n_steps, link_loss=plan.gateway.fwd_loss.kind != "none")
     delays = applied.delay_models()
     if plan.scenario.curvature_source == "measured":
         # RHO_REF travels with E_Y of the same plant step: the ECU's curvature is that step's, as its e_y

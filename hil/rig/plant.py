@@ -29,7 +29,7 @@ that whole interval: in lockstep the ECU's answer to ``x[n-1]`` arrives
 before step ``n`` exactly as in the simulator; in real time this is exact
 whenever plant -> ECU -> plant takes less than one period.
 
-Fail-safe (latched until :meth:`reset` or ``RIG_CONTROL`` RESET): causes are
+Fail-safe (latched for the life of the node; a reset does not clear it): causes are
 a stale command feed (``INPUT_TIMEOUT``), ``max_consecutive_rejects``
 rejected ``STEERING_CMD`` frames in a row (``BAD_CRC``, ``STALE_COUNTER``,
 ``COUNTER_JUMP``, ``WRONG_DLC``), ``|e_y| > tracking_limit_m``
@@ -54,7 +54,7 @@ import numpy as np
 from cantools.database.can import Database
 
 from hil.can.codec import cycle_time_s, quantization_step
-from hil.can.enums import CMD_AGE_NONE, CMD_COUNTER_NONE, FailsafeReason, NodeState
+from hil.can.enums import CMD_AGE_NONE, CMD_SEQ_MODULO, FailsafeReason, NodeState
 from hil.control.limits import SteeringLimits
 from hil.disturbance import Disturbance
 from hil.model import TABLE1, DiscretePlant, SensorSpec, VehicleParams
@@ -117,7 +117,7 @@ class PlantNode(RigNode):
         Steps of the run (:attr:`hil.scenario.RunPlan.n_steps`); sizes the curvature table.
     db
         The DBC (``None`` loads the rig's).
-    run_id
+    control_key
         See :class:`~hil.rig.node.RigNode`.
     """
 
@@ -139,7 +139,7 @@ class PlantNode(RigNode):
         settle_s: float = 3.0,
         n_steps: int | None = None,
         db: Database | None = None,
-        run_id: int | None = None,
+        control_key: bytes | None = None,
     ) -> None:
         self.path = path
         self.config = config
@@ -169,7 +169,7 @@ class PlantNode(RigNode):
             max_consecutive_rejects=config.max_consecutive_rejects,
             max_delta_counter=config.max_delta_counter,
             db=db,
-            run_id=run_id,
+            control_key=control_key,
         )
         self._periodic = []
         for phase, name in enumerate(_PERIODIC):
@@ -183,13 +183,13 @@ class PlantNode(RigNode):
 
     @classmethod
     def from_plan(cls, plan, *, config: PlantConfig | None = None, db: Database | None = None,
-                  run_id: int | None = None) -> PlantNode:
+                  control_key: bytes | None = None) -> PlantNode:
         """The plant of a :class:`hil.scenario.RunPlan` (its ``[plant]`` table unless ``config`` is given)."""
         sc = plan.scenario
         return cls(path=plan.path, speed_mps=sc.plant_speed_mps, dt_s=plan.dt_s,
                    config=plan.plant if config is None else config, limits=sc.limits, params=sc.plant_params,
                    lag_s=sc.plant_spec.actuator.lag_s, disturbance=sc.disturbance, sensor=sc.plant_spec.sensor,
-                   n_steps=plan.n_steps, db=db, run_id=run_id)
+                   n_steps=plan.n_steps, db=db, control_key=control_key)
 
     def _reset_node(self) -> None:
         self.x = np.zeros(self.model.n_states)
@@ -198,8 +198,8 @@ class PlantNode(RigNode):
         self.command_rad = 0.0
         self.command_step: int | None = None
         self.command_mode: int | None = None
-        self.command_counter: int | None = None
-        self.applied_command: tuple[int, int] | None = None  # (STEP, COUNTER) of the command applied over the last step
+        self.command_seq: int | None = None
+        self.applied_command: tuple[int, int] | None = None  # (STEP, position) of the command applied over the last step
         self._fresh = False
 
     # -- inputs ---------------------------------------------------------------------------
@@ -212,7 +212,7 @@ class PlantNode(RigNode):
         self.command_rad = delta
         self.command_step = int(values["STEP"])
         self.command_mode = int(values["MODE"])
-        self.command_counter = int(values["COUNTER"])
+        self.command_seq = self._commands_accepted - 1  # its position among the accepted commands
         self._fresh = True
 
     # -- the period -----------------------------------------------------------------------
@@ -245,7 +245,7 @@ class PlantNode(RigNode):
             if not self._fresh and self.command_step is not None:
                 self._command_holds += 1
             self._fresh = False
-            self.applied_command = None if self.command_step is None else (self.command_step, self.command_counter)
+            self.applied_command = None if self.command_step is None else (self.command_step, self.command_seq)
             return self.command_rad
         self.applied_command = None
         step = self.limits.max_rate_rad_s * self.dt_s
@@ -275,12 +275,12 @@ class PlantNode(RigNode):
         return frames
 
     def _applied_values(self, n: int) -> dict:
-        """Which command was applied over ``[n-1, n]``: ``CMD_COUNTER`` and ``CMD_AGE`` of ``TRACKING_AUX``."""
-        age, counter = CMD_AGE_NONE, CMD_COUNTER_NONE
+        """Which command was applied over ``[n-1, n]``: ``CMD_SEQ`` and ``CMD_AGE`` of ``TRACKING_AUX``."""
+        age, seq = CMD_AGE_NONE, 0
         if n >= 1 and self.applied_command is not None:
-            echo, counter = self.applied_command
+            echo, seq = self.applied_command
             age = min((n - 1 - echo) % _U16, CMD_AGE_NONE)
-        return {"CMD_COUNTER": counter, "CMD_AGE": age}
+        return {"CMD_SEQ": seq % CMD_SEQ_MODULO, "CMD_AGE": age}
 
     def station_m(self, n: int) -> float:
         """Station of run step ``n``, ``s = V n dt`` (m)."""

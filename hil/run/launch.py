@@ -4,7 +4,11 @@
 the logger, gateway, plant and ECU (:class:`~hil.run.children.Child`), and the
 orchestrator's :class:`~hil.run.monitor.Monitor`.
 
-Start (:meth:`Rig.start`): the broker (SCHED_FIFO :data:`PRIORITIES` with
+Start (:meth:`Rig.start`): the run's secret (``HIL_BUS_KEY_FILE`` if the user
+set one, else a new 0600 key file in the run folder, removed at the end),
+inherited by every child through ``HIL_BUS_KEY_FILE``: the broker admits only
+clients that prove they hold it, and ``RIG_CONTROL`` is MAC'd with keys derived
+from it (:mod:`hil.can.auth`, :mod:`hil.can.secoc`); the broker (SCHED_FIFO :data:`PRIORITIES` with
 ``--rt``, pinned with ``--cpu broker=N``), the logger first (it records
 everything and hands its timing address to the nodes), the gateway (on both
 segments before the nodes send their first heartbeat), plant and ECU; every
@@ -24,7 +28,6 @@ import os
 import secrets
 import sys
 import time
-import zlib
 from pathlib import Path
 
 from hil.can.enums import RigCommand
@@ -58,15 +61,29 @@ class Rig:
         self.specs: dict[str, str] = {}
         self.env = child_env()
         self.t_start: float | None = None
+        self.secret: bytes | None = None
+        self._own_key: Path | None = None
 
     @property
     def mcap(self) -> Path:
         return self.run_dir / "run.mcap"
 
+    def _make_secret(self) -> None:
+        """The run's secret: the user's ``HIL_BUS_KEY_FILE``, else a new key file only this run knows."""
+        from hil.can.auth import KEY_FILE_ENV, load_secret, write_key_file
+
+        if self.env.get(KEY_FILE_ENV):
+            self.secret = load_secret(environ=self.env)
+            return
+        self._own_key = self.run_dir / ".bus.key"
+        self._own_key.unlink(missing_ok=True)
+        self.secret = write_key_file(self._own_key)
+        self.env[KEY_FILE_ENV] = str(self._own_key)
+
     def _start_broker(self) -> None:
         from hil.can.embedded import EmbeddedBusServer
 
-        self.server = EmbeddedBusServer().start()
+        self.server = EmbeddedBusServer(key=self.secret).start()
         print(f"hil run: {BROKER} pid {self.server.pid} at {self.server.address}", file=sys.stderr, flush=True)
         self.specs = {"ecu": f"embedded:vcan0@{self.server.address}", "plant": f"embedded:vcan1@{self.server.address}"}
         if self.options.rt:
@@ -109,6 +126,7 @@ class Rig:
         """
         from hil.rt.hostprobe import HOST_PROBE_METADATA
 
+        self._make_secret()
         if self.kind == "embedded":
             self._start_broker()
         else:
@@ -139,9 +157,11 @@ class Rig:
         from hil.run.monitor import Monitor
         from hil.run.hygiene import ECU_PHASE
 
-        scenario_id = zlib.crc32(self.plan.scenario.name.encode()) & 0xFFFF
-        self.monitor = Monitor({seg: open_bus(spec) for seg, spec in self.specs.items()}, load_dbc(), run_id=run_id,
-                               scenario_id=scenario_id, n_steps=self.plan.n_steps)
+        from hil.can.auth import KEY_FILE_ENV
+
+        key = self.env.get(KEY_FILE_ENV) if self.kind == "embedded" else None  # this process holds the key too
+        buses = {seg: open_bus(f"{spec}?key={key}" if key else spec) for seg, spec in self.specs.items()}
+        self.monitor = Monitor(buses, load_dbc(), run_id=run_id, secret=self.secret, n_steps=self.plan.n_steps)
         if self.plan.clock == "realtime":
             # START just after the ECU's slot: it reaches the plant before the plant's next slot and the
             # ECU before its own next one, so the ECU's run step n is the plant's step n + ECU_PHASE.
@@ -196,6 +216,8 @@ class Rig:
             self.monitor.close()
         if self.server is not None:
             self.server.stop()
+        if self._own_key is not None:
+            self._own_key.unlink(missing_ok=True)  # the secret dies with the run
         return info
 
 

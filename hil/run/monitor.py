@@ -27,13 +27,16 @@ _MAX_DRAIN = 20000
 class Monitor:
     """Reads the plant segment for progress and fail-safes; drains the ECU segment; sends RIG_CONTROL."""
 
-    def __init__(self, buses: dict, db, *, run_id: int, scenario_id: int, n_steps: int) -> None:
+    def __init__(self, buses: dict, db, *, run_id: int, secret: bytes | None, n_steps: int) -> None:
         from hil.can.codec import E2EEncoder
+        from hil.can.secoc import SecOCSigner, control_key
 
         self.buses = buses
         self.db = db
         self.encoders = {seg: E2EEncoder(db, clip=True) for seg in buses}
-        self.run_id, self.scenario_id, self.n_steps = run_id, scenario_id, n_steps
+        # the nodes' keys (hil.run.node_process): one per segment, from the run's secret
+        self.signers = {seg: SecOCSigner(db, control_key(secret, run_id, segment=seg)) for seg in buses}
+        self.run_id, self.n_steps = run_id, n_steps
         self.ids = {db.get_message_by_name(n).frame_id: db.get_message_by_name(n)
                     for n in ("PATH_PROGRESS", "PLANT_STATUS", "ECU_STATUS", "GATEWAY_STATUS")}
         self.step = -1
@@ -47,8 +50,7 @@ class Monitor:
 
     def control_frame(self, segment: str, command: RigCommand) -> can.Message:
         """The ``RIG_CONTROL`` frame of ``command`` for ``segment``."""
-        return self.encoders[segment].encode("RIG_CONTROL", {"COMMAND": int(command), "SCENARIO_ID": self.scenario_id,
-                                                             "RUN_ID": self.run_id})
+        return self.encoders[segment].encode("RIG_CONTROL", self.signers[segment].sign({"COMMAND": int(command)}))
 
     def send_control(self, command: RigCommand, *, order=("plant", "ecu")) -> None:
         """Send ``command`` on the segments in ``order`` (plant first: it leads the run) and keep repeating it."""

@@ -37,7 +37,8 @@ class NodeProcessOptions:
     clock, duration_s
         ``None``: the scenario's.
     run_id
-        Obey ``RIG_CONTROL`` of this run only (``None``: any).
+        Obey only ``RIG_CONTROL`` of this run: a MAC keyed by the run's secret (``$HIL_BUS_KEY_FILE`` /
+        ``$HIL_BUS_KEY_FD``) or, without one, by the id alone (binding, not security); ``None``: any.
     timing_to
         The logger's timing address.
     stats_out
@@ -83,14 +84,18 @@ def run_node_process(options: NodeProcessOptions, name: str) -> int:
     hygiene.die_with_parent()
     stop = hygiene.install_stop_handlers()
     plan = plan_for(options)
+    from hil.can.auth import load_secret
+    from hil.can.secoc import control_key
+
+    key = control_key(load_secret(), options.run_id, segment=name)  # the plant on the plant segment, the ECU on its own
     if name == "plant":
         from hil.rig.plant import PlantNode
 
-        node = PlantNode.from_plan(plan, run_id=options.run_id)
+        node = PlantNode.from_plan(plan, control_key=key)
     else:
         from hil.rig.ecu import EcuNode
 
-        node = EcuNode.from_plan(plan, run_id=options.run_id)
+        node = EcuNode.from_plan(plan, control_key=key)
     bus = open_bus(options.bus)
     result = {"node": name, "exit_reason": "error"}
     try:
