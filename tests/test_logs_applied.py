@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hil.logs.analysis import analyse_run
-from hil.logs.applied import applied_delays, compare_applied
+from hil.logs.applied import applied_inputs, compare_applied
 from hil.logs.synth import simulate_realtime_run
 from hil.logs.analysis import rig_trace
 from hil.scenario import DelaySpec, GatewayConfig, load_scenario, plan_run
@@ -43,7 +43,7 @@ def test_the_offline_run_driven_by_the_applied_delays_equals_the_rig(tmp_path, k
     assert c.applied.notes == () and c.steps == steps.size
     assert c.ey_diff_max_m <= 1e-9, c.ey_diff_max_m
     # the delays really varied where the links jitter: a constant-delay simulation would not do
-    f = c.applied.fwd_steps[20:c.applied.exact_steps]
+    f = c.applied.fwd_steps()[20:c.applied.exact_steps]
     if "gateway" in kw:
         assert f.max() - f.min() >= 10
 
@@ -53,9 +53,9 @@ def test_the_reconstructed_delays_are_the_gateways(tmp_path):
     # of step k - 20, which answered e_y[k - 20] (the ECU runs half a step after the plant)
     plan, a, steps, ey, c = _oracle(tmp_path, duration_s=0.5, gateway=GatewayConfig.constant(0.02, 0.0))
     ap = c.applied
-    assert ap.ecu_lag_steps == 0 and ap.exact_steps == steps.size - 1
-    assert set(ap.fwd_steps[20:ap.exact_steps]) == {20} and set(ap.back_steps[:ap.exact_steps]) == {0}
-    assert np.array_equal(ap.fwd_steps[:20], np.arange(20) + 1)  # nothing applied yet: the initial 0
+    assert c.ecu_lag_steps == 0 and ap.exact_steps == steps.size - 1
+    assert set(ap.fwd_steps()[20:ap.exact_steps]) == {20} and set(ap.back_steps()[:ap.exact_steps]) == {0}
+    assert np.array_equal(ap.fwd_steps()[:20], np.arange(20) + 1)  # nothing applied yet: the initial 0
     assert c.ey_diff_max_m <= 1e-9
 
 
@@ -70,5 +70,5 @@ def test_a_log_missing_a_command_stops_the_comparison_and_says_why(tmp_path):
     from hil.can.codec import load_dbc
 
     dec = Decoder(load_dbc()).decode_table(table.take(np.flatnonzero(keep)))
-    ap = applied_delays(dec, plan.n_steps)
+    ap = applied_inputs(dec, plan.n_steps)
     assert 150 < ap.exact_steps < plan.n_steps and any("missing from" in n for n in ap.notes)

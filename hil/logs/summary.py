@@ -167,7 +167,7 @@ def _header(outcome, plan) -> dict:
 
 
 def _offline_applied(plan, analysis, notes: list) -> dict | None:
-    """The offline run driven by the delays the log shows applied, against the rig (:mod:`hil.logs.applied`)."""
+    """The rig's objects replayed through the inputs the log shows each step used, against the rig (:mod:`hil.logs.applied`)."""
     from hil.errors import HilError
     from hil.logs.applied import compare_applied
 
@@ -177,13 +177,13 @@ def _offline_applied(plan, analysis, notes: list) -> dict | None:
     try:
         c = compare_applied(plan, analysis.decoded, tr.steps, tr.e_y_m)
     except HilError as exc:
-        notes.append(f"no offline simulation with the applied delays: {exc}")
+        notes.append(f"no replay of the applied inputs: {exc}")
         return None
     notes.extend(c.applied.notes)
     return {"steps_compared": c.steps, "max_abs_ey_m": c.max_abs_ey_m, "ey_diff_max_m": c.ey_diff_max_m,
-            "ecu_lag_steps": c.applied.ecu_lag_steps,
-            "fwd_delay_steps": distribution(c.applied.fwd_steps[: c.applied.exact_steps]),
-            "back_delay_steps": distribution(c.applied.back_steps[: c.applied.exact_steps])}
+            "ecu_lag_steps": c.ecu_lag_steps,
+            "fwd_delay_steps": distribution(c.applied.fwd_steps()[: c.applied.exact_steps]),
+            "back_delay_steps": distribution(c.applied.back_steps()[: c.applied.exact_steps])}
 
 
 def _gateway_delays(s: dict, analysis, plan, notes: list) -> None:

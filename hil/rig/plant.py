@@ -227,18 +227,22 @@ class PlantNode(RigNode):
             return self._rho_list[k]
         return float(self.path.curvature_at(self.speed_mps * (k * self.dt_s)))
 
-    def _disturbance_at(self, k: int) -> np.ndarray | None:
+    def disturbance_at(self, k: int) -> np.ndarray | None:
         """The disturbance inputs held over ``[k, k+1]`` (``None``: undisturbed)."""
         if self._w_table is None:
             return None
         return self._w_table[min(k, len(self._w_table) - 1)]
 
+    def sensor_noise_m(self, n: int) -> float:
+        """The sensor noise on the ``e_y`` reported at step ``n`` (m; 0 without noise)."""
+        if self._noise is not None and 0 <= n < len(self._noise):
+            return self._noise[n]
+        return 0.0
+
     def measured_e_y_m(self, n: int) -> float:
         """The ``e_y`` the plant's sensor reports at step ``n``: the state plus the sensor noise (m)."""
         e = float(self.x[3])
-        if self._noise is not None and 0 <= n < len(self._noise):
-            e = e + self._noise[n]
-        return e
+        return e + self._noise[n] if self._noise is not None and 0 <= n < len(self._noise) else e
 
     def _interval_command(self) -> float:
         if self.state == NodeState.RUNNING:
@@ -256,7 +260,7 @@ class PlantNode(RigNode):
         self._check_freshness(now_s)
         while self._x_step < n:
             u = self._interval_command()
-            self.x = self.model.step(self.x, u, self.curvature_at_step(self._x_step), self._disturbance_at(self._x_step))
+            self.x = self.model.step(self.x, u, self.curvature_at_step(self._x_step), self.disturbance_at(self._x_step))
             self.delta_applied_rad = u
             self._x_step += 1
         x = self.x

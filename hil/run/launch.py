@@ -146,9 +146,9 @@ class Rig:
                 return False  # the gateway is on both segments before the nodes send their first heartbeat
         if not wait_ready([self.children[n] for n in ("plant", "ecu")], timeout, abort=abort):
             return False
+        self._open_monitor(run_id)  # first: the ready lines below are printed just before START goes out
         for c in self.children.values():
             print(f"hil run: {c.name} pid {c.pid} ready", file=sys.stderr, flush=True)
-        self._open_monitor(run_id)
         return True
 
     def _open_monitor(self, run_id: int) -> None:
