@@ -132,6 +132,7 @@ class RunAnalysis:
     loops: dict = field(default_factory=dict)
     frames_accounting: FrameAccounting = field(default_factory=FrameAccounting)
     plan: object = field(default=None, repr=False)
+    applied: object = field(default=None, repr=False)  #: hil.logs.applied.AppliedComparison (the replay)
     _metrics: object = field(default=None, repr=False, compare=False)
 
     def headline_jitter(self) -> list[PeriodJitter]:
@@ -372,11 +373,12 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None, plan=None) 
         dt = ts.decoder.message.cycle_time / 1000.0 if ts is not None and ts.decoder.message.cycle_time else 1e-3
     delays = _delays(decoded, table)
     tracking = _tracking(decoded, table, dt, t_first)
-    sim = None
+    sim = applied = None
     if simulate:
         sim, why = _simulate(plan, tracking, why)
         if sim is None:
             notes.append(f"no offline comparison: {why}")
+        applied = _replay(plan, decoded, tracking, notes)
     loss_models = {d: plan.gateway.loss(d).kind for d in DIRECTIONS} if plan is not None else None
     gateway_ran = outcome is not None and "gateway" in outcome.processes
     accounting = account_frames(decoded, db, counters, delays, loss_models=loss_models, gateway_ran=gateway_ran)
@@ -388,8 +390,24 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None, plan=None) 
         frames=frames, duration_s=duration_s, dt_s=dt, messages=_period_jitter(decoded, table), nodes=timing,
         delays=delays, tracking=tracking, sim=sim, failsafe_events=_heartbeat_failsafes(decoded, table),
         host_probe=probe, summary_json=summary, notes=notes, decoded=decoded, counters=counters,
-        loops=_loops(counters, timing), frames_accounting=accounting, plan=plan,
+        loops=_loops(counters, timing), frames_accounting=accounting, plan=plan, applied=applied,
     )
+
+
+def _replay(plan, decoded, tracking: TrackingStats | None, notes: list):
+    """The rig's objects replayed through the inputs the log names (:mod:`hil.logs.applied`), or ``None``."""
+    from hil.errors import HilError
+    from hil.logs.applied import compare_applied
+
+    if plan is None or tracking is None or tracking.e_y_m.size == 0:
+        return None
+    try:
+        c = compare_applied(plan, decoded, tracking.steps, tracking.e_y_m)
+    except HilError as exc:
+        notes.append(f"no replay of the applied inputs: {str(exc).splitlines()[0][:160]}")
+        return None
+    notes.extend(c.applied.notes)
+    return c
 
 
 def _simulate(plan, tracking: TrackingStats | None, why: str) -> tuple[SimComparison | None, str]:

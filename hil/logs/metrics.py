@@ -105,6 +105,13 @@ class RunMetrics:
     max_abs_ey_diff_sim_m: float = _m("m", "max \\|rig − simulation\\| of e_y at equal plant steps",
                                       "log and simulator")
     rms_ey_diff_sim_m: float = _m("m", "rms of rig − simulation at equal plant steps", "log and simulator")
+    e_y_end_m: float = _m("m", "`TRACKING_STATE.E_Y` of the last plant step logged (signed: drift shows)", _LOG)
+    ey_diff_applied_max_m: float = _m(
+        "m", "max \\|rig − replay\\| of `E_Y`: the run's ECU and plant objects replayed through the inputs the log "
+        "shows each step used (`hil.logs.applied`); 0 up to float noise under any host load",
+        "log and replay")
+    steps_applied: float = _m("steps", "plant steps the replay of the applied inputs covers (the log names their "
+                              "inputs)", "log and replay")
     failsafe_events: float = _m("events", "fail-safe entries of ECU and plant", _COUNTERS)
     host_noise_p99_s: float = _m("s", "the host probe's wake latency p99 before the run (`hil.host_probe`)",
                                  "MCAP, else summary.json")
@@ -235,6 +242,10 @@ def compute_metrics(a) -> RunMetrics:
     v["sim_max_abs_ey_m"] = sim.sim_max_abs_ey_m if sim else _NAN
     v["max_abs_ey_diff_sim_m"] = sim.max_abs_ey_diff_m if sim else _NAN
     v["rms_ey_diff_sim_m"] = sim.rms_ey_diff_m if sim else _NAN
+    v["e_y_end_m"] = float(tr.e_y_m[-1]) if tr is not None and tr.e_y_m.size else _NAN
+    rep = a.applied
+    v["ey_diff_applied_max_m"] = rep.ey_diff_max_m if rep is not None and rep.steps else _NAN
+    v["steps_applied"] = float(rep.steps) if rep is not None else _NAN
     events = a.failsafe_entries()
     v["failsafe_events"] = float(sum(events.values())) if events else _NAN
     v["host_noise_p99_s"] = a.host_probe.wake_latency_p99_s if a.host_probe else _NAN

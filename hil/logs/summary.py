@@ -166,25 +166,15 @@ def _header(outcome, plan) -> dict:
             "message": outcome.message}
 
 
-def _offline_applied(plan, analysis, notes: list) -> dict | None:
-    """The rig's objects replayed through the inputs the log shows each step used, against the rig (:mod:`hil.logs.applied`)."""
-    from hil.errors import HilError
-    from hil.logs.applied import compare_applied
-
-    tr = analysis.tracking if analysis is not None else None
-    if tr is None or tr.e_y_m.size == 0:
+def _offline_applied(analysis) -> dict | None:
+    """``summary.json``'s view of the replay of the applied inputs (:attr:`RunAnalysis.applied`)."""
+    c = analysis.applied if analysis is not None else None
+    if c is None:
         return None
-    try:
-        c = compare_applied(plan, analysis.decoded, tr.steps, tr.e_y_m)
-    except HilError as exc:
-        notes.append(f"no replay of the applied inputs: {exc}")
-        return None
-    notes.extend(c.applied.notes)
     return {"steps_compared": c.steps, "max_abs_ey_m": c.max_abs_ey_m, "ey_diff_max_m": c.ey_diff_max_m,
             "ecu_lag_steps": c.ecu_lag_steps,
             "fwd_delay_steps": distribution(c.applied.fwd_steps()[: c.applied.exact_steps]),
             "back_delay_steps": distribution(c.applied.back_steps()[: c.applied.exact_steps])}
-
 
 def _gateway_delays(s: dict, analysis, plan, notes: list) -> None:
     gw = analysis.counters.gateway if analysis is not None else None
@@ -293,7 +283,7 @@ def build_summary(outcome, *, write: bool = True) -> dict:
         s["steps_logged"] = 0
     sim = analysis.sim if analysis is not None else None
     s["offline"] = sim.summary_dict() if sim is not None else None
-    s["offline_applied"] = _offline_applied(plan, analysis, notes)
+    s["offline_applied"] = _offline_applied(analysis)
     _gateway_delays(s, analysis, plan, notes)
     _log_figures(s, analysis, plan)
     _nodes(s, analysis, metrics)

@@ -99,8 +99,9 @@ class RunPlan:
 
     @property
     def round_trip_delay_steps(self) -> int:
-        """The nominal loop delay ``fwd + back`` in steps: what a predictor controller is told."""
-        return self.fwd_delay_steps + self.back_delay_steps
+        """What a predictor controller is told (steps): ``[controller].known_delay_s``, else ``fwd + back``."""
+        known = self.scenario.known_delay_s
+        return self.fwd_delay_steps + self.back_delay_steps if known is None else round(known / self.dt_s)
 
     @property
     def nominal_command_age_s(self) -> float:

@@ -19,6 +19,7 @@ an unknown key is an error in both. Example (``rig/scenarios/*.toml``)::
     rate_hz = 1000.0
     curvature_source = "path"   # path | measured
     estimate_delay = false      # predictors: estimate the loop delay online (TRACKING_AUX.CMD_AGE)
+    known_delay_s = 0.1         # predictors: the round trip they are told (default: the gateway's nominal)
 
     [delay]                     # constant delays (hil.scenario.gateway)
     fwd_s = 0.1                 # ECU -> plant (the paper's input delay, Fig. 5a)
@@ -51,7 +52,7 @@ from hil.control.registry import CONTROLLER_NAMES, controller_info
 from hil.disturbance import Disturbance
 from hil.errors import ConfigError, HilError
 from hil.model import TABLE1, PlantSpec, VehicleParams
-from hil.scenario.gateway import GatewayConfig, parse_delay_table, parse_gateway_table
+from hil.scenario.gateway import MAX_DELAY_S, GatewayConfig, parse_delay_table, parse_gateway_table
 from hil.scenario.nodes import EcuConfig, PlantConfig, RigConfig, parse_ecu_table, parse_plant_table, parse_rig_table
 from hil.scenario.vehicle import parse_disturbance_table, parse_model_table, parse_plant_vehicle
 from hil.toml_table import Table, load_toml
@@ -80,6 +81,9 @@ class Scenario:
         Controller name (:data:`hil.control.registry.CONTROLLER_NAMES`).
     estimate_delay
         Whether a predictor estimates the loop delay online.
+    known_delay_s
+        The round-trip delay a predictor is told (s; its estimator's start); ``None``: the
+        gateway models' nominal delays (:class:`~hil.scenario.plan.RunPlan`).
     model
         The controller's nominal model ``G_n`` (``[controller.model]``, Table 1 by default).
     plant_spec
@@ -116,6 +120,7 @@ class Scenario:
     plant: PlantConfig = field(default_factory=PlantConfig)
     ecu: EcuConfig = field(default_factory=EcuConfig)
     estimate_delay: bool = False
+    known_delay_s: float | None = None
     model: VehicleParams = TABLE1
     plant_spec: PlantSpec = field(default_factory=PlantSpec)
     disturbance: Disturbance | None = None
@@ -166,7 +171,7 @@ def _check_name(name: str, where: str) -> str:
     return name
 
 
-def _controller(t: Table) -> tuple[str, float, str, bool, VehicleParams]:
+def _controller(t: Table) -> tuple[str, float, str, bool, float | None, VehicleParams]:
     name = t.string("name", "cdob_pid")
     if name not in CONTROLLER_NAMES:
         raise ConfigError(f"{t.key_name('name')} {name!r} is not one of {', '.join(CONTROLLER_NAMES)}")
@@ -176,9 +181,12 @@ def _controller(t: Table) -> tuple[str, float, str, bool, VehicleParams]:
     if estimate and not controller_info(name).uses_delay:
         delayed = ", ".join(n for n in CONTROLLER_NAMES if controller_info(n).uses_delay)
         raise ConfigError(f"{t.key_name('estimate_delay')}: {name} has no delay to estimate (predictors: {delayed})")
+    known = t.number("known_delay_s", None, min=0.0, max=MAX_DELAY_S)
+    if known is not None and not controller_info(name).uses_delay:
+        raise ConfigError(f"{t.key_name('known_delay_s')}: {name} is told no delay")
     model = parse_model_table(t.table("model"))
     t.done()
-    return name, rate, source, estimate, model
+    return name, rate, source, estimate, known, model
 
 
 def parse_scenario(data: dict, *, source: str | None = None, default_name: str = "scenario") -> Scenario:
@@ -193,7 +201,7 @@ def parse_scenario(data: dict, *, source: str | None = None, default_name: str =
     vehicle = top.table("vehicle")
     speed = vehicle.number("speed_mps", 10.0, above=0.0)
     vehicle.done()
-    controller, rate, curvature_source, estimate, model = _controller(top.table("controller"))
+    controller, rate, curvature_source, estimate, known, model = _controller(top.table("controller"))
     fwd_s, back_s = parse_delay_table(top.table("delay"))
     steer = top.table("steering")
     limits = SteeringLimits(
@@ -216,7 +224,7 @@ def parse_scenario(data: dict, *, source: str | None = None, default_name: str =
     return Scenario(
         name=name, description=description, path_spec=path_spec, speed_mps=speed, controller=controller,
         rate_hz=rate, curvature_source=curvature_source, limits=limits, settle_s=settle, gateway=gateway,
-        rig=rig, plant=plant, ecu=ecu, estimate_delay=estimate, model=model, plant_spec=plant_spec,
+        rig=rig, plant=plant, ecu=ecu, estimate_delay=estimate, known_delay_s=known, model=model, plant_spec=plant_spec,
         disturbance=disturbance, source=source,
     )
 
