@@ -20,6 +20,13 @@ Payloads
 (byte ``i`` is bits ``8 i .. 8 i + 7``; shorter payloads are zero-padded,
 ``length`` says how many bytes are real); CAN FD payloads longer than eight
 bytes are kept whole in ``long_data``.
+
+Chunks
+------
+Readers hand long logs over as a stream of tables (:meth:`LogReader.chunks
+<hil.logs.formats.base.LogReader.chunks>`) that share one code space: a
+segment or channel keeps its index in every later chunk (new names are
+appended), so :meth:`FrameTable.concat` of the chunks is the whole log.
 """
 
 from __future__ import annotations
@@ -31,7 +38,10 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-__all__ = ["FrameTable", "FrameTableBuilder", "time_ns_of"]
+__all__ = ["FrameTable", "FrameTableBuilder", "time_ns_of", "time_ns_array"]
+
+#: |timestamp| [s] beyond which integer nanoseconds overflow int64 (2**63 ns is 9.22e9 s).
+_INT64_LIMIT_S = 9.2e9
 
 
 def time_ns_of(timestamp_s: float) -> int:
@@ -45,6 +55,16 @@ def time_ns_of(timestamp_s: float) -> int:
         return 0
     whole = math.floor(timestamp_s)
     return int(whole) * 1_000_000_000 + round((timestamp_s - whole) * 1e9)
+
+
+def time_ns_array(timestamp_s: np.ndarray) -> np.ndarray:
+    """:func:`time_ns_of` of every element (the same float operations, so the same integers).
+
+    The timestamps must be finite and below 9.2e9 s in magnitude (the readers' sanity check).
+    """
+    ts = np.asarray(timestamp_s, dtype=np.float64)
+    whole = np.floor(ts)
+    return whole.astype(np.int64) * 1_000_000_000 + np.rint((ts - whole) * 1e9).astype(np.int64)
 
 
 @dataclass
@@ -65,6 +85,8 @@ class FrameTable:
     channels : tuple of str
     arbitration_id : ndarray of uint32
     is_extended_id, is_remote_frame, is_error_frame, is_fd : ndarray of bool
+    bitrate_switch, error_state_indicator : ndarray of bool
+        CAN FD flags (all False when the format or the frame has none).
     dlc : ndarray of int16
         Data length code (CAN FD: the length in bytes, as python-can).
     length : ndarray of int16
@@ -90,9 +112,17 @@ class FrameTable:
     length: np.ndarray
     payload: np.ndarray
     long_data: dict = field(default_factory=dict)
+    bitrate_switch: np.ndarray = None
+    error_state_indicator: np.ndarray = None
 
     _COLUMNS = ("time_ns", "timestamp_s", "segment", "channel", "arbitration_id", "is_extended_id",
-                "is_remote_frame", "is_error_frame", "is_fd", "dlc", "length", "payload")
+                "is_remote_frame", "is_error_frame", "is_fd", "dlc", "length", "payload", "bitrate_switch",
+                "error_state_indicator")
+
+    def __post_init__(self) -> None:
+        for name in ("bitrate_switch", "error_state_indicator"):
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros(len(self), dtype=bool))
 
     def __len__(self) -> int:
         return int(self.time_ns.shape[0])
@@ -101,6 +131,21 @@ class FrameTable:
     def empty(cls) -> "FrameTable":
         """A table without frames."""
         return FrameTableBuilder().build()
+
+    @classmethod
+    def concat(cls, tables: Sequence["FrameTable"]) -> "FrameTable":
+        """Chunks of one reader (one code space, see the module docstring) as one table, in order."""
+        tables = [t for t in tables if t is not None]
+        if not tables:
+            return cls.empty()
+        segments = max((t.segments for t in tables), key=len)
+        channels = max((t.channels for t in tables), key=len)
+        cols = {c: np.concatenate([getattr(t, c) for t in tables]) for c in cls._COLUMNS}
+        long, base = {}, 0
+        for t in tables:
+            long.update({base + i: d for i, d in t.long_data.items()})
+            base += len(t)
+        return cls(segments=segments, channels=channels, long_data=long, **cols)
 
     # ------------------------------------------------------------------ selection
     def take(self, rows) -> "FrameTable":
@@ -150,6 +195,7 @@ class FrameTable:
             is_extended_id=bool(self.is_extended_id[i]), is_remote_frame=remote,
             is_error_frame=bool(self.is_error_frame[i]), is_fd=bool(self.is_fd[i]), dlc=int(self.dlc[i]),
             data=None if remote else self.data(i), channel=self.channels[int(self.channel[i])], check=False,
+            bitrate_switch=bool(self.bitrate_switch[i]), error_state_indicator=bool(self.error_state_indicator[i]),
         )
 
     def segment_names(self) -> list[str]:
@@ -179,7 +225,12 @@ class FrameTableBuilder:
         self.dlc: list[int] = []
         self.length: list[int] = []
         self.payload: list[int] = []
+        self.brs: list[bool] = []
+        self.esi: list[bool] = []
         self.long: dict[int, bytes] = {}
+
+    def __len__(self) -> int:
+        return len(self.ids)
 
     def segment_code(self, name: str) -> int:
         code = self._seg.get(name)
@@ -195,9 +246,17 @@ class FrameTableBuilder:
         return code
 
     def add(self, segment: str, msg: can.Message) -> None:
-        """Append one frame."""
+        """Append one frame.
+
+        Raises
+        ------
+        ValueError
+            A timestamp whose nanoseconds do not fit int64 (the readers count such records as damaged).
+        """
         ts = msg.timestamp
         ts = float(ts) if ts is not None and math.isfinite(ts) else 0.0
+        if not -_INT64_LIMIT_S < ts < _INT64_LIMIT_S:
+            raise ValueError(f"timestamp {ts!r} s is out of range")
         data = bytes(msg.data or b"")
         n = len(self.ids)
         self.t_ns.append(time_ns_of(ts))
@@ -212,8 +271,23 @@ class FrameTableBuilder:
         self.dlc.append(int(msg.dlc or 0))
         self.length.append(len(data))
         self.payload.append(int.from_bytes(data[:8], "little"))
+        self.brs.append(bool(msg.bitrate_switch))
+        self.esi.append(bool(msg.error_state_indicator))
         if len(data) > 8:
             self.long[n] = data
+
+    def flush(self) -> FrameTable:
+        """The frames added since the last flush as a table, and forget them (not the codes).
+
+        Segment and channel codes stay as assigned, so consecutive flushes are chunks of
+        one code space (:meth:`FrameTable.concat`).
+        """
+        table = self.build(list(self._seg))
+        for name in ("t_ns", "ts", "seg", "ch", "ids", "ext", "rtr", "err", "fd", "dlc", "length", "payload", "brs",
+                     "esi"):
+            getattr(self, name).clear()
+        self.long = {}
+        return table
 
     def extend(self, frames: Iterable[tuple[str, can.Message]]) -> "FrameTableBuilder":
         for seg, msg in frames:
@@ -241,4 +315,6 @@ class FrameTableBuilder:
             length=np.asarray(self.length, dtype=np.int16),
             payload=np.asarray(self.payload, dtype=np.uint64),
             long_data=dict(self.long),
+            bitrate_switch=np.asarray(self.brs, dtype=bool),
+            error_state_indicator=np.asarray(self.esi, dtype=bool),
         )

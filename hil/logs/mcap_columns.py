@@ -33,7 +33,7 @@ import numpy as np
 from hil.errors import LogError
 from hil.logs.frames import FrameTable
 
-__all__ = ["MCAP_BATCH", "PARALLEL_MIN_FRAMES", "read_table"]
+__all__ = ["MCAP_BATCH", "PARALLEL_MIN_FRAMES", "read_table", "iter_tables"]
 
 # The hil.CanFrame record exactly as hil.mcaplog.layout.FrameEncoder writes it.
 _FRAME_RE = re.compile(
@@ -55,22 +55,23 @@ _LEAN_RE = re.compile(
 MCAP_BATCH = 200_000
 #: Runs with more raw frames than this are parsed by two processes.
 PARALLEL_MIN_FRAMES = 600_000
-_COLS = ("time_ns", "timestamp_s", "segment", "channel", "arbitration_id", "is_extended_id", "is_remote_frame",
-         "is_error_frame", "is_fd", "dlc", "length", "payload")
+_COLS = FrameTable._COLUMNS
 
 
-def _parse_record(item, run, path) -> tuple[tuple, bool]:
+def _parse_record(item, run, path) -> tuple[tuple, tuple]:
+    """One record as the regular expression's groups, and its CAN FD flags ``(is_fd, brs, esi)``."""
     log_time, cid, seq, payload = item
     m = _FRAME_RE.match(payload + b"\n")
     if m:
-        return m.groups(), False
+        return m.groups(), (False, False, False)
     try:
         d = json.loads(payload)
         tf = (b"false", b"true")
         row = (repr(float(d["timestamp"])).encode(), str(int(d["arbitration_id"])).encode(),
                tf[bool(d["is_extended_id"])], tf[bool(d["is_remote_frame"])], tf[bool(d["is_error_frame"])],
                str(int(d["dlc"])).encode(), bytes.fromhex(d["data"]).hex().encode(), str(d["channel"]).encode())
-        return row, bool(d.get("is_fd", False))
+        return row, (bool(d.get("is_fd", False)), bool(d.get("bitrate_switch", False)),
+                     bool(d.get("error_state_indicator", False)))
     except (ValueError, KeyError, TypeError, AttributeError) as exc:
         topic = run.channels[cid].topic
         raise LogError(f"{path}: {topic} message {seq} is not a CanFrame record ({exc})") from None
@@ -82,7 +83,7 @@ def _columns(batch: list, seg_of_cid: np.ndarray, chan_codes: dict, run, path, e
     cid = np.fromiter(map(itemgetter(1), batch), dtype=np.int64, count=n)
     blob = b"\n".join(map(itemgetter(3), batch)) + b"\n" if n else b""
     zeros = np.zeros(n, dtype=bool)
-    ext = rtr = err = fd = zeros
+    ext = rtr = err = fd = brs = esi = zeros
     rows = None
     if n and b"true" not in blob:
         rows = (_LEAN_TS_RE if exact_ts else _LEAN_RE).findall(blob)
@@ -98,13 +99,12 @@ def _columns(batch: list, seg_of_cid: np.ndarray, chan_codes: dict, run, path, e
             rows = None
     if rows is None:
         rows = _FRAME_RE.findall(blob) if n else []
-        fd = np.zeros(n, dtype=bool)
+        fd, brs, esi = (np.zeros(n, dtype=bool) for _ in range(3))
         if len(rows) != n:  # some record is not in the writer's exact form: parse each one
             rows = []
             for k, it in enumerate(batch):
-                row, is_fd = _parse_record(it, run, path)
+                row, (fd[k], brs[k], esi[k]) = _parse_record(it, run, path)
                 rows.append(row)
-                fd[k] = is_fd
         ts = np.fromiter(map(float, (r[0] for r in rows)), dtype=np.float64, count=n)
         ids = np.fromiter(map(int, (r[1] for r in rows)), dtype=np.uint32, count=n)
         ext = np.array([r[2] == b"true" for r in rows], dtype=bool)
@@ -128,7 +128,8 @@ def _columns(batch: list, seg_of_cid: np.ndarray, chan_codes: dict, run, path, e
     chan = np.fromiter((chan_codes.setdefault(c, len(chan_codes)) for c in chans), dtype=np.int16, count=n)
     return {"time_ns": time_ns, "timestamp_s": ts, "segment": seg_of_cid[cid], "channel": chan,
             "arbitration_id": ids, "is_extended_id": ext, "is_remote_frame": rtr, "is_error_frame": err,
-            "is_fd": fd, "dlc": dlc, "length": length, "payload": payload, "long": long}
+            "is_fd": fd, "dlc": dlc, "length": length, "payload": payload, "bitrate_switch": brs,
+            "error_state_indicator": esi, "long": long}
 
 
 def _read_range(run, path, chan_ids, seg_of_cid, start_ns=None, end_ns=None, exact_ts=True) -> tuple[list, list]:
@@ -263,3 +264,35 @@ def read_table(run, path, *, segments=None, ids=None, parallel: bool | None = No
     if ids is not None:
         table = table.take(np.isin(table.arbitration_id, np.fromiter(set(ids), dtype=np.uint32)))
     return table, problems
+
+
+def iter_tables(run, path, *, segments=None, ids=None, rows: int = MCAP_BATCH):
+    """The raw frames of ``run`` as consecutive tables of at most ``rows`` frames, in receive-time order.
+
+    The streaming counterpart of :func:`read_table` (one process, one batch in memory):
+    every table shares the segment and channel codes of the first (new channels are
+    appended), so their concatenation equals :func:`read_table`'s table.
+    """
+    chans = {c.id: c for c in run.channels.values() if c.kind == "raw" and (segments is None or c.segment in segments)}
+    seg_names = [s for s in run.segments if s in {c.segment for c in chans.values()}]
+    seg_of_cid = np.zeros(max(chans, default=0) + 1, dtype=np.int16)
+    for cid, c in chans.items():
+        seg_of_cid[cid] = seg_names.index(c.segment)
+    keep = None if ids is None else np.fromiter(set(ids), dtype=np.uint32)
+    codes: dict[bytes, int] = {}
+    it = run.messages(list(chans), order="time")
+    sent = 0
+    while True:
+        batch = list(islice(it, rows))
+        if not batch and sent:
+            return
+        cols = _columns(batch, seg_of_cid, codes, run, path)
+        long = cols.pop("long")
+        table = FrameTable(segments=tuple(seg_names), channels=tuple(c.decode("utf-8", "replace") for c in codes),
+                           long_data=long, **cols)
+        if keep is not None:
+            table = table.take(np.isin(table.arbitration_id, keep))
+        sent += 1
+        yield table
+        if len(batch) < rows:
+            return
