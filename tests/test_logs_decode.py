@@ -227,7 +227,7 @@ def test_jsonl_lines_are_json_with_units_and_exact_values(rig_mcap):
     lines = out.getvalue().splitlines()
     assert n == len(lines) == d.decoded_frames
     first = json.loads(lines[0])
-    assert set(first) == {"timestamp_s", "segment", "channel", "id", "message", "signals", "units"}
+    assert set(first) == {"timestamp_s", "segment", "channel", "id", "is_extended_id", "message", "signals", "units"}
     ts = d.messages["TRACKING_STATE"]
     k = int(np.flatnonzero(np.sort(np.concatenate([c.rows for c in d.messages.values()])) == ts.rows[5])[0])
     rec = json.loads(lines[k])
@@ -255,7 +255,7 @@ def test_cli_decode_reports_unknown_ids_on_stderr_and_exits_0(tmp_path, capsys):
                  "garbage line\n")
     assert main(["decode", str(p), "--out", str(tmp_path / "o.csv")]) == 0
     err = capsys.readouterr().err
-    assert "unknown id 0x555: 2 frames" in err and "skipped 1 unreadable line" in err
+    assert "unknown id 0x555: 2 frames" in err and "skipped 1 damaged record(s) (not a frame line 1)" in err
     assert (tmp_path / "o.csv").read_text().count("\n") == 2
 
 
@@ -282,7 +282,7 @@ def test_cli_decode_empty_and_garbage_only_logs_fail_clearly(tmp_path, capsys):
     q.write_text("nothing\nto\nsee\n")
     assert main(["decode", str(q)]) == 2
     err = capsys.readouterr().err
-    assert "skipped 3 unreadable line" in err and "no CAN frames" in err
+    assert "skipped 3 damaged record(s): not a frame line 3" in err and "no CAN frames" in err
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

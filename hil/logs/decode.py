@@ -21,6 +21,16 @@ A frame is decoded when it is a data frame, its ID (and ID type) is in the
 DBC and its length equals the DBC's (as the logger does); the others are
 counted: :attr:`DecodedLog.unknown_ids` (per ID), ``wrong_length`` (per
 message) and ``not_data``.
+
+Types: a signal whose conversion is integer (integer raw value, scale and
+offset, not IEEE float) is an integer column (``int64``; ``uint64`` for an
+unsigned 64-bit raw value) in every frame, multiplexed or not
+(:func:`signal_kind`); a multiplexed signal absent from a frame (another
+multiplexer value) is marked absent (:attr:`MessageColumns.present`), never
+a number.
+
+The writers (CSV, Parquet, JSON lines) and the streaming decode of whole
+files are :mod:`hil.logs.sinks` and :mod:`hil.logs.stream`.
 """
 
 from __future__ import annotations
@@ -34,11 +44,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from cantools.database.can import Database, Message
 
-from hil.errors import DbcError
+from hil.errors import DbcError, HilError
 from hil.logs.frames import FrameTable
+from hil.logs.textcols import decimals_of
 
 __all__ = ["SignalSpec", "MessageDecoder", "MessageColumns", "DecodedLog", "Decoder", "column_names",
-           "write_csv", "write_jsonl", "format_id"]
+           "write_csv", "write_jsonl", "format_id", "signal_kind", "dbc_for", "decode_log"]
 
 _U64 = np.uint64
 
@@ -77,7 +88,8 @@ class SignalSpec:
         bits = (word >> _U64(self.shift)) & mask
         if self.is_float:
             if self.length == 32:
-                return bits.astype(np.uint32).view(np.float32).astype(np.float64)
+                with np.errstate(invalid="ignore"):  # signalling NaN patterns are values too
+                    return bits.astype(np.uint32).view(np.float32).astype(np.float64)
             return bits.view(np.float64)
         if self.is_signed:  # two's complement: move the sign bit to bit 63, shift back arithmetically
             up = np.int64(64 - self.length)
@@ -91,6 +103,15 @@ class SignalSpec:
         if self.integer:
             return raw * int(self.scale) + int(self.offset)
         return raw.astype(np.float64) * self.scale + self.offset
+
+
+def signal_kind(sig) -> str:
+    """``"int"``, ``"uint"`` (unsigned 64-bit raw, no scaling) or ``"float"``: the type cantools decodes ``sig`` to."""
+    if sig.is_float or not isinstance(sig.conversion.raw_to_scaled(0, decode_choices=False), int):
+        return "float"
+    if sig.length >= 64 and not sig.is_signed and sig.conversion.scale >= 0:
+        return "uint"
+    return "int"
 
 
 def _signal_spec(sig) -> SignalSpec | None:
@@ -140,6 +161,10 @@ class MessageDecoder:
         self.length = int(message.length)
         self.signal_names = [s.name for s in message.signals]
         self.units = [s.unit or "" for s in message.signals]
+        self.kinds = {s.name: signal_kind(s) for s in message.signals}
+        #: Decimal places of each signal's scale/offset grid (the text writers' fast path, :mod:`hil.logs.textcols`).
+        self.decimals = {s.name: max(decimals_of(s.conversion.scale), decimals_of(s.conversion.offset))
+                         for s in message.signals}
         specs = [_signal_spec(s) for s in message.signals]
         self.vectorized = (self.length <= 8 and not message.is_multiplexed() and all(s is not None for s in specs))
         self.specs = specs if self.vectorized else []
@@ -152,19 +177,35 @@ class MessageDecoder:
         return {s.name: s.scaled(s.raw(swapped if s.big_endian else word)) for s in self.specs}
 
     def decode_frames(self, datas: list[bytes]) -> dict[str, np.ndarray]:
-        """Physical values of frames given their payloads (cantools, frame by frame)."""
+        """Physical values of frames given their payloads (cantools, frame by frame); see :meth:`decode_frames_present`."""
+        return self.decode_frames_present(datas)[0]
+
+    def decode_frames_present(self, datas: list[bytes]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """``(values, present)`` of frames given their payloads (cantools, frame by frame).
+
+        ``values[name]`` has the signal's type (:func:`signal_kind`); where the signal is absent
+        (a multiplexed signal of another multiplexer value) ``present[name]`` is False and the
+        value is 0 (integers) or NaN (floats).
+        """
         cols: dict[str, list] = {n: [] for n in self.signal_names}
         for d in datas:
             values = self.message.decode(d, decode_choices=False, scaling=True)
             for n, col in cols.items():
                 col.append(values.get(n))
-        out = {}
+        out, present = {}, {}
         for n, col in cols.items():
-            if all(isinstance(v, int) and not isinstance(v, bool) for v in col):
-                out[n] = np.array(col, dtype=np.int64) if col else np.zeros(0, dtype=np.int64)
+            here = np.fromiter((v is not None for v in col), dtype=bool, count=len(col))
+            kind = self.kinds[n]
+            if kind != "float" and all(isinstance(v, int) for v in col if v is not None):
+                dtype = np.uint64 if kind == "uint" else np.int64
+                try:
+                    out[n] = np.array([0 if v is None else v for v in col], dtype=dtype)
+                except OverflowError:  # a scaled 64-bit value beyond the integer type
+                    out[n] = np.array([np.nan if v is None else float(v) for v in col], dtype=np.float64)
             else:
                 out[n] = np.array([np.nan if v is None else float(v) for v in col], dtype=np.float64)
-        return out
+            present[n] = here
+        return out, present
 
     def decode(self, data: bytes) -> dict:
         """Physical values of one payload (Python numbers), the same as cantools'."""
@@ -185,11 +226,19 @@ class MessageColumns:
         Their rows in the :class:`~hil.logs.frames.FrameTable`, in table order.
     values : dict of str to ndarray
         Signal name -> physical values, one per row.
+    present : dict of str to ndarray of bool, optional
+        Signal name -> whether the frame has the signal (multiplexed messages); None: every
+        frame has every signal.
     """
 
     decoder: MessageDecoder
     rows: np.ndarray
     values: dict
+    present: dict | None = None
+
+    def has(self, signal: str) -> np.ndarray | None:
+        """Mask of the rows that carry ``signal`` (None: all do)."""
+        return None if self.present is None else self.present.get(signal)
 
 
 @dataclass
@@ -228,6 +277,9 @@ class DecodedLog:
         if cols is None or signal not in cols.values:
             return np.zeros(0, dtype=np.int64), np.zeros(0)
         rows, vals = cols.rows, cols.values[signal]
+        here = cols.has(signal)
+        if here is not None:
+            rows, vals = rows[here], vals[here]
         if segment is not None:
             code = self.table.segment_code(segment)
             keep = self.table.segment[rows] == (-1 if code is None else code)
@@ -335,13 +387,14 @@ class Decoder:
                 rows = rows[ok]
             if rows.size == 0:
                 continue
+            present = None
             if dec.vectorized:
                 values = dec.decode_words(table.payload[rows])
             else:
-                values, rows = self._per_frame(dec, table, rows, out)
+                values, present, rows = self._per_frame(dec, table, rows, out)
                 if rows.size == 0:
                     continue
-            out.messages[dec.name] = MessageColumns(dec, rows, values)
+            out.messages[dec.name] = MessageColumns(dec, rows, values, present)
         return out
 
     @staticmethod
@@ -356,10 +409,8 @@ class Decoder:
                 continue
             good.append(r)
             datas.append(d)
-        return dec.decode_frames(datas), np.asarray(good, dtype=np.int64)
-
-
-# --------------------------------------------------------------------------- writers
+        values, present = dec.decode_frames_present(datas)
+        return values, present, np.asarray(good, dtype=np.int64)
 
 
 def column_names(decoders: Iterable[MessageDecoder]) -> list[tuple[str, str, str]]:
@@ -379,113 +430,6 @@ def column_names(decoders: Iterable[MessageDecoder]) -> list[tuple[str, str, str
     return out
 
 
-def _fmt_values(values: np.ndarray) -> list[str]:
-    if values.dtype.kind in "iu":
-        return list(map(str, values.tolist()))
-    return [repr(v) if math.isfinite(v) else ("nan" if v != v else ("inf" if v > 0 else "-inf"))
-            for v in values.tolist()]
-
-
-def _json_values(values: np.ndarray) -> list[str]:
-    if values.dtype.kind in "iu":
-        return list(map(str, values.tolist()))
-    return [repr(v) if math.isfinite(v) else "null" for v in values.tolist()]
-
-
-def _csv_cell(text: str) -> str:
-    if any(c in text for c in ',"\n\r'):
-        return '"' + text.replace('"', '""') + '"'
-    return text
-
-
-def _lines(decoded: DecodedLog, make_group_lines) -> np.ndarray:
-    """Every decoded frame's line, in table order (each message's lines built column-wise)."""
-    total = decoded.decoded_frames
-    lines = np.empty(total, dtype=object)
-    if total == 0:
-        return lines
-    all_rows = np.concatenate([c.rows for c in decoded.messages.values()])
-    pos = np.empty(all_rows.size, dtype=np.int64)
-    pos[np.argsort(all_rows, kind="stable")] = np.arange(all_rows.size)
-    start = 0
-    for cols in decoded.messages.values():
-        k = cols.rows.size
-        lines[pos[start:start + k]] = make_group_lines(cols)
-        start += k
-    return lines
-
-
-def write_csv(decoded: DecodedLog, fh, *, decoders: Iterable[MessageDecoder] | None = None) -> int:
-    """Write one CSV row per decoded frame, in log order; returns the number of rows.
-
-    Columns: ``timestamp_s, segment, channel, id, message`` and one column per
-    signal of ``decoders`` (default: every message of the DBC seen in the log,
-    see :func:`column_names`); a row fills its own message's cells only.
-    ``timestamp_s`` is the recorded timestamp, exactly (shortest round-trip
-    representation); values likewise (integers as integers).
-    """
-    table = decoded.table
-    decs = list(decoders) if decoders is not None else [c.decoder for c in decoded.messages.values()]
-    cols = column_names(decs)
-    fh.write(",".join(["timestamp_s", "segment", "channel", "id", "message"] + [_csv_cell(h) for _, _, h in cols]) + "\n")
-    index = {(m, s): i for i, (m, s, _) in enumerate(cols)}
-    segs = [_csv_cell(s) for s in table.segments]
-    chans = [_csv_cell(c) for c in table.channels]
-
-    def group(mc: MessageColumns) -> list[str]:
-        d = mc.decoder
-        slots = [""] * len(cols)
-        present = []
-        for n in d.signal_names:
-            if (d.name, n) in index:
-                slots[index[(d.name, n)]] = "%s"
-                present.append(n)
-        tmpl = "%s,%s,%s," + f"{format_id(d.frame_id, d.is_extended)},{d.name}," + ",".join(slots) + "\n"
-        rows = mc.rows
-        ts = list(map(repr, table.timestamp_s[rows].tolist()))
-        sg = [segs[c] for c in table.segment[rows].tolist()]
-        ch = [chans[c] for c in table.channel[rows].tolist()]
-        vals = [_fmt_values(mc.values[n]) for n in present]
-        return [tmpl % t for t in zip(ts, sg, ch, *vals)]
-
-    lines = _lines(decoded, group)
-    fh.writelines(lines.tolist())
-    return int(lines.size)
-
-
-def write_jsonl(decoded: DecodedLog, fh) -> int:
-    """Write one JSON object per decoded frame, in log order; returns the number of lines.
-
-    ``{"timestamp_s": 1700000000.001, "segment": "plant", "channel": "vcan1",
-    "id": 272, "message": "TRACKING_STATE", "signals": {"E_Y": 0.01, ...},
-    "units": {"E_Y": "m", ...}}``; non-finite floats are ``null``.
-    """
-    table = decoded.table
-    segs = [json.dumps(s) for s in table.segments]
-    chans = [json.dumps(c) for c in table.channels]
-
-    def group(mc: MessageColumns) -> list[str]:
-        d = mc.decoder
-        names = d.signal_names
-        body = ",".join(f"{json.dumps(n)}:%s" for n in names)
-        units = json.dumps(dict(zip(names, d.units)), separators=(",", ":"))
-        tmpl = ('{"timestamp_s":%s,"segment":%s,"channel":%s,' + f'"id":{d.frame_id},"message":{json.dumps(d.name)},'
-                + '"signals":{' + body + '},"units":' + units.replace("%", "%%") + "}\n")
-        rows = mc.rows
-        ts = list(map(repr, table.timestamp_s[rows].tolist()))
-        sg = [segs[c] for c in table.segment[rows].tolist()]
-        ch = [chans[c] for c in table.channel[rows].tolist()]
-        vals = [_json_values(mc.values[n]) for n in names]
-        return [tmpl % t for t in zip(ts, sg, ch, *vals)]
-
-    lines = _lines(decoded, group)
-    fh.writelines(lines.tolist())
-    return int(lines.size)
-
-
-# --------------------------------------------------------------------------- the command's work
-
-
 def dbc_for(reader, dbc=None) -> Database:
     """The DBC to decode a log with: ``dbc`` (path or Database) if given, else the one attached
     to the MCAP, else the rig's own (``hil/data/hil.dbc``).
@@ -493,71 +437,34 @@ def dbc_for(reader, dbc=None) -> Database:
     Raises
     ------
     DbcError
-        The DBC file does not load.
+        The DBC file does not load (one line: escaped, cut to a terminal line).
     LogError
         The attached DBC does not load.
     """
     from hil.can.codec import load_dbc
+    from hil.logs.damage import clean
 
     if isinstance(dbc, Database):
         return dbc
-    if dbc is not None:
-        return load_dbc(dbc)
-    run = getattr(reader, "run", None)
-    if run is not None and run.dbc_text is not None:
-        return run.load_dbc()
-    return load_dbc()
+    try:
+        if dbc is not None:
+            return load_dbc(dbc)
+        run = getattr(reader, "run", None)
+        if run is not None and run.dbc_text is not None:
+            return run.load_dbc()
+        return load_dbc()
+    except HilError as exc:
+        raise type(exc)(clean(str(exc).replace("\n", " "), 300)) from None
 
 
-@dataclass
-class DecodeSummary:
-    """What :func:`decode_log` did: frames read and written, and the notes for stderr."""
+def __getattr__(name: str):
+    # The writers and the command's streaming work live in their own modules (they import this one).
+    if name in ("write_csv", "write_jsonl"):
+        from hil.logs import sinks
 
-    frames: int
-    rows: int
-    messages: dict
-    notes: list
+        return getattr(sinks, name)
+    if name in ("decode_log", "DecodeSummary"):
+        from hil.logs import stream
 
-    def line(self, path, out) -> str:
-        per = ", ".join(f"{k} {v}" for k, v in sorted(self.messages.items()))
-        return f"{path}: decoded {self.rows} of {self.frames} frames to {out} ({per or 'none'})"
-
-
-def decode_log(path, fh, *, dbc=None, jsonl: bool = False, segments=None, messages=None, format: str | None = None,
-               channel_map=None) -> DecodeSummary:
-    """Decode a log of any format to CSV (or JSON lines) on ``fh``.
-
-    Raises
-    ------
-    LogError
-        Unreadable log, or a log without frames (after the segment filter).
-    DbcError
-        No frame has an ID of the DBC (the wrong DBC?), or a bad ``--message``.
-    """
-    from hil.logs.readers import no_frames_error, open_log
-
-    with open_log(path, format=format, channel_map=channel_map) as reader:
-        db = dbc_for(reader, dbc)
-        table = reader.table(segments=segments)
-        notes = reader.stats.notes(path)
-        stats = reader.stats
-    if len(table) == 0:
-        raise no_frames_error(path, stats, filtered=bool(segments))
-    decoder = Decoder(db)
-    wanted = None
-    if messages:
-        wanted = [decoder.by_name(m).name for m in messages]
-    decoded = decoder.decode_table(table, messages=wanted)
-    if decoded.decoded_frames == 0:
-        ids = ", ".join(format_id(f, e) for (f, e), _ in decoded.unknown_ids.most_common(5))
-        why = "; ".join(decoded.skipped_lines()[:3])
-        raise DbcError(f"{path}: none of its {len(table)} frames is a message of the DBC ({why})"
-                       + ("; is it the right DBC?" if ids else ""))
-    if jsonl:
-        rows = write_jsonl(decoded, fh)
-    else:
-        decs = [decoder.by_name(m) for m in wanted] if wanted else None
-        rows = write_csv(decoded, fh, decoders=decs)
-    return DecodeSummary(frames=len(table), rows=rows,
-                         messages={k: int(v.rows.size) for k, v in decoded.messages.items()},
-                         notes=notes + decoded.skipped_lines())
+        return getattr(stream, name)
+    raise AttributeError(f"module 'hil.logs.decode' has no attribute {name!r}")
