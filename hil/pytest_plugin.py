@@ -155,11 +155,11 @@ def assert_budget(run: HilRun, budget, *, junit: str | os.PathLike | None = None
     :func:`pytest.skip`. ``junit`` also writes ``hil check``'s JUnit XML.
     """
     __tracebackhide__ = True  # pytest shows the user's call, not this helper
-    from hil.logs.budget import check_budget, format_table, junit_xml
+    from hil.logs.budget import check_budget, format_table, junit_xml, write_junit
 
     result = check_budget(run.metrics, budget, host_probe=run.host_probe, run=run.name)
     if junit is not None:
-        Path(junit).write_text(junit_xml(result), encoding="utf-8")
+        write_junit(junit, junit_xml(result))
     if not result.judged:
         pytest.skip(f"hil budget {result.budget.name!r} for {run.name}: {result.verdict()}")
     if result.failures:

@@ -15,7 +15,7 @@ from hil.logs.budget import (EXIT_FAIL, EXIT_NOT_JUDGED, EXIT_PASS, Limit, check
 from hil.rt.hostprobe import HostProbe
 from hil.logs.synth import simulate_realtime_run
 
-XSD = xmlschema.XMLSchema(Path(__file__).parent / "data" / "junit.xsd")
+XSD = xmlschema.XMLSchema(Path(__file__).parent / "data" / "junit-10.xsd")
 
 GATEWAY = """[gateway]
 seed = 2

@@ -35,7 +35,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from hil.errors import HilError
     from hil.logs.analysis import analyse_run
-    from hil.logs.budget import check_budget, format_table, junit_error_xml, junit_xml, load_budget
+    from hil.logs.budget import check_budget, format_table, junit_error_xml, junit_xml, load_budget, write_junit
 
     t0 = time.perf_counter()
     try:
@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         a = analyse_run(args.run, simulate=needs_sim, dbc=args.dbc)
     except HilError as exc:
         if args.junit is not None:  # CI still finds a report, with the reason as an <error>
-            _write(args.junit, junit_error_xml(str(exc), run=str(args.run), budget=str(args.budget)))
+            write_junit(args.junit, junit_error_xml(str(exc), run=str(args.run), budget=str(args.budget)))
         raise
     result = check_budget(a.metrics(), budget, host_probe=a.host_probe, run=str(a.path))
     if args.metrics_out is not None:
@@ -52,10 +52,5 @@ def run(args: argparse.Namespace) -> int:
     result.time_s = time.perf_counter() - t0
     print(format_table(result))
     if args.junit is not None:
-        _write(args.junit, junit_xml(result))
+        write_junit(args.junit, junit_xml(result))
     return result.exit_code
-
-
-def _write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text, encoding="utf-8")

@@ -41,6 +41,7 @@ import datetime as _dt
 import difflib
 import math
 import os
+import re
 import socket
 import tomllib
 from collections.abc import Mapping
@@ -50,10 +51,11 @@ from xml.etree import ElementTree as ET
 
 from hil.errors import ConfigError
 from hil.logs.metrics import metric_names
+from hil.logs.units import format_value
 
-__all__ = ["EXIT_PASS", "EXIT_FAIL", "EXIT_BAD_INPUT", "EXIT_NOT_JUDGED", "BASE_METRICS", "Limit", "Budget",
-           "MetricCheck", "BudgetResult", "load_budget", "parse_budget", "check_budget", "junit_xml",
-           "junit_error_xml", "format_table"]
+__all__ = ["EXIT_PASS", "EXIT_FAIL", "EXIT_BAD_INPUT", "EXIT_NOT_JUDGED", "BASE_METRICS", "PER_ITEM", "Limit",
+           "Budget", "MetricCheck", "BudgetResult", "load_budget", "parse_budget", "check_budget", "junit_xml",
+           "junit_error_xml", "write_junit", "xml_text", "format_table"]
 
 EXIT_PASS, EXIT_FAIL, EXIT_BAD_INPUT, EXIT_NOT_JUDGED = 0, 1, 2, 3
 
@@ -87,26 +89,79 @@ class Budget:
     source: str = ""
 
 
+#: Metrics with per-item values, and what names an item (``frames_lost.fwd``, ``deadline_misses.ecu``).
+PER_ITEM = {
+    **{f"period_jitter_{p}_s": "message@segment" for p in ("p50", "p99", "max")},
+    "late_frames": "message@segment",
+    **{f"wake_latency_{p}_s": "node" for p in ("p50", "p99", "max")},
+    "deadline_misses": "node",
+    "frames_lost": "direction",
+    "frames": "segment",
+}
+#: Metrics that exist only per item.
+ONLY_PER_ITEM = frozenset({"frames"})
+_QUALIFIER = {
+    "message@segment": (re.compile(r"^[A-Za-z_][A-Za-z0-9_]*@[^\s@.]+$"), "MESSAGE@segment, e.g. TRACKING_STATE@plant"),
+    "node": (re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$"), "a node name, e.g. ecu"),
+    "direction": (re.compile(r"^(fwd|back)$"), "fwd or back"),
+    "segment": (re.compile(r"^[^\s@.]+$"), "a segment name, e.g. plant"),
+}
+_RANGE_KEYS = ("min", "max")
+
+
 def _number(v, where: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"{where} must be a finite number, got {v!r}")
+        raise ConfigError(f"{where} must be a finite number, got {shown(v)}")
     return float(v)
 
 
-def _flatten(prefix: str, value, out: dict, where: str) -> None:
+def _limit(value, where: str) -> Limit:
+    """A number (upper limit) or a ``{min, max}`` table (inclusive), checked."""
     if isinstance(value, Mapping):
-        keys = set(value)
-        if keys and keys <= {"min", "max"}:
-            lo = _number(value["min"], f"{where}: {prefix}.min") if "min" in value else None
-            hi = _number(value["max"], f"{where}: {prefix}.max") if "max" in value else None
-            if lo is not None and hi is not None and lo > hi:
-                raise ConfigError(f"{where}: {prefix} has min {lo:g} > max {hi:g}")
-            out[prefix] = Limit(lo, hi)
-            return
-        for k, v in value.items():
-            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out, where)
-        return
-    out[prefix] = Limit(max=_number(value, f"{where}: {prefix}"))
+        extra = [k for k in value if k not in _RANGE_KEYS]
+        if extra or not value:
+            close = [difflib.get_close_matches(str(k), _RANGE_KEYS, n=1) for k in extra]
+            hint = "".join(f"; {k!r} is not min or max" + (f" (did you mean {c[0]}?)" if c else "")
+                           for k, c in zip(extra, close))
+            raise ConfigError(f"{where}: a range is {{ min = .., max = .. }}, got {shown(dict(value))}{hint}")
+        lo = _number(value["min"], f"{where}.min") if "min" in value else None
+        hi = _number(value["max"], f"{where}.max") if "max" in value else None
+        if lo is not None and hi is not None and lo > hi:
+            raise ConfigError(f"{where} has min {lo:g} > max {hi:g}")
+        return Limit(lo, hi)
+    return Limit(max=_number(value, where))
+
+
+def _qualifier(base: str, item: str, where: str) -> str:
+    kind = PER_ITEM.get(base)
+    if kind is None:
+        per = ", ".join(sorted(PER_ITEM))
+        raise ConfigError(f"{where}: {base} has no per-item values (only {per} do); a range is "
+                          f"{{ min = .., max = .. }}")
+    pattern, what = _QUALIFIER[kind]
+    if not pattern.match(item):
+        raise ConfigError(f"{where}: {shown(item)} does not name an item of {base} ({what})")
+    return f"{base}.{item}"
+
+
+def _limits(raw: Mapping, source: str) -> dict:
+    """``[limits]`` -> ``{metric: Limit}``: every name known, every value a limit (one-line errors)."""
+    out: dict[str, Limit] = {}
+    for key, value in raw.items():
+        key = str(key)
+        where = f"{source}: [limits].{key}"
+        base, dot, item = key.partition(".")
+        check_metric_name(base, source)
+        if dot:
+            out[_qualifier(base, item, where)] = _limit(value, where)
+        elif isinstance(value, Mapping) and value and not set(value) & set(_RANGE_KEYS) and base in PER_ITEM:
+            for sub, v in value.items():  # period_jitter_p99_s = { "TRACKING_STATE@plant" = 2e-4 }
+                out[_qualifier(base, str(sub), f"{where}.{sub}")] = _limit(v, f"{where}.{sub}")
+        elif base in ONLY_PER_ITEM:
+            raise ConfigError(f"{where}: {base} is per item only ({base}.<{PER_ITEM[base]}>)")
+        else:
+            out[key] = _limit(value, where)
+    return out
 
 
 def check_metric_name(name: str, where: str = "budget") -> str:
@@ -116,7 +171,7 @@ def check_metric_name(name: str, where: str = "budget") -> str:
         return name
     close = difflib.get_close_matches(base, BASE_METRICS, n=3)
     hint = f"; did you mean {', '.join(close)}?" if close else "; see docs/logs.md for the metric names"
-    raise ConfigError(f"{where}: unknown metric {name!r}{hint}")
+    raise ConfigError(f"{where}: unknown metric {shown(name)}{hint}")
 
 
 def parse_budget(data: Mapping, *, source: str = "budget", default_name: str = "budget") -> Budget:
@@ -125,30 +180,30 @@ def parse_budget(data: Mapping, *, source: str = "budget", default_name: str = "
     Raises
     ------
     ConfigError
-        Unknown keys, a missing or empty ``[limits]`` table, a non-number, min > max, an unknown metric.
+        Unknown keys, a missing or empty ``[limits]`` table, an empty or misspelt range, a
+        non-number, min > max, an unknown metric or item (one line each).
     """
     if not isinstance(data, Mapping):
         raise ConfigError(f"{source}: a budget must be a table")
     data = dict(data)
     name = data.pop("name", default_name)
-    if not isinstance(name, str) or not name:
-        raise ConfigError(f"{source}: name must be a non-empty string")
-    data.pop("description", None)
+    if not isinstance(name, str) or not name.strip():
+        raise ConfigError(f"{source}: name must be a non-empty string, got {shown(name)}")
+    description = data.pop("description", "")
+    if not isinstance(description, str):
+        raise ConfigError(f"{source}: description must be a string, got {shown(description)}")
     noise = data.pop("max_host_noise_p99_s", None)
     if noise is not None:
         noise = _number(noise, f"{source}: max_host_noise_p99_s")
         if noise <= 0:
-            raise ConfigError(f"{source}: max_host_noise_p99_s must be > 0 s")
+            raise ConfigError(f"{source}: max_host_noise_p99_s must be > 0 s, got {shown(noise)}")
     limits_raw = data.pop("limits", None)
     if data:
-        raise ConfigError(f"{source}: unknown key(s) {', '.join(sorted(data))} (metrics go in the [limits] table)")
+        raise ConfigError(f"{source}: unknown key(s) {', '.join(shown(k) for k in sorted(data))} "
+                          "(metrics go in the [limits] table)")
     if not isinstance(limits_raw, Mapping) or not limits_raw:
         raise ConfigError(f"{source}: needs a [limits] table with at least one metric")
-    limits: dict[str, Limit] = {}
-    _flatten("", limits_raw, limits, source)
-    for k in limits:
-        check_metric_name(k, source)
-    return Budget(name=name, limits=limits, max_host_noise_p99_s=noise, source=source)
+    return Budget(name=name, limits=_limits(limits_raw, source), max_host_noise_p99_s=noise, source=source)
 
 
 def load_budget(budget: str | os.PathLike | Mapping | Budget) -> Budget:
@@ -233,9 +288,14 @@ class BudgetResult:
 
 
 def _fmt(name: str, v: float) -> str:
-    from hil.logs.report import format_value
-
     return format_value(name, v)
+
+
+def shown(value) -> str:
+    """``repr(value)`` safe for a one-line message: control characters escaped, long values cut."""
+    from hil.logs.damage import clean
+
+    return clean(repr(value), 60)
 
 
 def check_budget(metrics: Mapping[str, float], budget: Budget | Mapping | str | os.PathLike, *,
@@ -302,57 +362,80 @@ def format_table(result: BudgetResult) -> str:
     return "\n".join(lines)
 
 
+_XML_BAD = re.compile("[^\t\n\r\x20-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
+
+
+def xml_text(text) -> str:
+    """``text`` with every character XML 1.0 forbids (control characters, lone surrogates) written as ``\\xNN``."""
+    return _XML_BAD.sub(lambda m: f"\\x{ord(m.group()):02x}", str(text))
+
+
+def _el(parent, tag: str, text: str | None = None, **attrs) -> ET.Element:
+    el = ET.SubElement(parent, tag, {k: xml_text(v) for k, v in attrs.items()})
+    if text is not None:
+        el.text = xml_text(text)
+    return el
+
+
+def _root(suite_name: str, n: int, fails: int, errors: int, skipped: int, time_s: str):
+    # <testsuites> carries no "skipped" (Jenkins' junit-10.xsd has none); <testsuite> does.
+    root = ET.Element("testsuites", {"name": "hil check", "tests": str(n), "failures": str(fails),
+                                     "errors": str(errors), "time": time_s})
+    suite = _el(root, "testsuite", name=suite_name, tests=str(n), failures=str(fails), errors=str(errors),
+                skipped=str(skipped), time=time_s, timestamp=_dt.datetime.now().replace(microsecond=0).isoformat(),
+                hostname=socket.gethostname())
+    return root, suite
+
+
+def _xml(root) -> str:
+    ET.indent(root)
+    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
 def junit_xml(result: BudgetResult, *, classname: str | None = None) -> str:
     """JUnit XML of a result: one ``<testcase>`` per metric, a ``<failure>`` with measured vs limit.
 
-    The layout is the common JUnit schema CI systems read (Jenkins, GitLab, GitHub
-    test reporters): ``<testsuites><testsuite ...><properties/><testcase/>...
-    <system-out/></testsuite></testsuites>``. A metric not measured is a failure
-    of type ``NotMeasured``; a run not judged has every testcase ``<skipped>``.
+    Valid against Jenkins' ``junit-10.xsd`` (``tests/data/junit-10.xsd``), which GitLab and GitHub
+    test reporters read too: ``<testsuites><testsuite ...><properties/><testcase/>...
+    <system-out/></testsuite></testsuites>``. A metric not measured is a failure of type
+    ``NotMeasured``; a run not judged has every testcase ``<skipped>``. Every name and text is
+    XML-escaped, and characters XML cannot hold (control characters) are written as ``\\xNN``.
     """
     n = len(result.checks)
     fails = sum(1 for c in result.checks if c.status in ("fail", "missing"))
     skipped = sum(1 for c in result.checks if c.status == "skipped")
-    t = f"{result.time_s:.3f}"
-    root = ET.Element("testsuites", name="hil check", tests=str(n), failures=str(fails), errors="0",
-                      skipped=str(skipped), time=t)
-    suite = ET.SubElement(root, "testsuite", name=result.budget.name, tests=str(n), failures=str(fails),
-                          errors="0", skipped=str(skipped), time=t,
-                          timestamp=_dt.datetime.now().replace(microsecond=0).isoformat(),
-                          hostname=socket.gethostname())
-    props = ET.SubElement(suite, "properties")
+    root, suite = _root(result.budget.name, n, fails, 0, skipped, f"{max(result.time_s, 0.0):.3f}")
+    props = _el(suite, "properties")
     for k, v in (("run", result.run), ("budget", result.budget.source), ("verdict", result.verdict()),
                  ("exit_code", str(result.exit_code)), ("host", result.host_message)):
-        ET.SubElement(props, "property", name=k, value=str(v))
+        _el(props, "property", name=k, value=str(v))
     cls = classname or f"hil.check.{result.budget.name}"
     for c in result.checks:
-        case = ET.SubElement(suite, "testcase", name=c.name, classname=cls, time="0")
+        case = _el(suite, "testcase", name=c.name, classname=cls, time="0")
         if c.status == "fail":
-            el = ET.SubElement(case, "failure", message=c.message, type="BudgetExceeded")
-            el.text = f"{c.name}: {c.message}"
+            _el(case, "failure", f"{c.name}: {c.message}", message=c.message, type="BudgetExceeded")
         elif c.status == "missing":
-            el = ET.SubElement(case, "failure", message=c.message, type="NotMeasured")
-            el.text = c.message
+            _el(case, "failure", c.message, message=c.message, type="NotMeasured")
         elif c.status == "skipped":
-            ET.SubElement(case, "skipped", message=c.message)
-    out = ET.SubElement(suite, "system-out")
-    out.text = format_table(result)
-    ET.indent(root)
-    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+            _el(case, "skipped", message=c.message)
+    _el(suite, "system-out", format_table(result))
+    return _xml(root)
 
 
 def junit_error_xml(message: str, *, run: str = "", budget: str = "") -> str:
     """JUnit XML for a check that could not run (bad input): one ``<testcase>`` with an ``<error>``."""
-    root = ET.Element("testsuites", name="hil check", tests="1", failures="0", errors="1", skipped="0", time="0")
-    suite = ET.SubElement(root, "testsuite", name=Path(budget).stem if budget else "budget", tests="1",
-                          failures="0", errors="1", skipped="0", time="0",
-                          timestamp=_dt.datetime.now().replace(microsecond=0).isoformat(),
-                          hostname=socket.gethostname())
-    props = ET.SubElement(suite, "properties")
+    root, suite = _root(Path(budget).stem if budget else "budget", 1, 0, 1, 0, "0")
+    props = _el(suite, "properties")
     for k, v in (("run", run), ("budget", budget), ("exit_code", str(EXIT_BAD_INPUT))):
-        ET.SubElement(props, "property", name=k, value=v)
-    case = ET.SubElement(suite, "testcase", name="hil check", classname="hil.check", time="0")
-    el = ET.SubElement(case, "error", message=message, type="BadInput")
-    el.text = message
-    ET.indent(root)
-    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+        _el(props, "property", name=k, value=v)
+    case = _el(suite, "testcase", name="hil check", classname="hil.check", time="0")
+    _el(case, "error", message, message=message, type="BadInput")
+    return _xml(root)
+
+
+def write_junit(path: str | os.PathLike, xml: str) -> Path:
+    """Write JUnit XML to ``path``, creating missing folders (``out/hil-check.xml`` in a fresh checkout)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(xml, encoding="utf-8")
+    return p

@@ -31,6 +31,7 @@ import numpy as np
 
 from hil.logs.analysis import RunAnalysis
 from hil.logs.jitter import histogram
+from hil.logs.units import format_value  # the one unit formatter (re-exported)
 
 __all__ = ["MAX_POINTS", "write_report", "envelope", "format_value", "jsonable"]
 
@@ -51,29 +52,6 @@ def envelope(x: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tupl
     xs = x[edges[:-1]]
     xe = x[np.maximum(edges[1:] - 1, edges[:-1])]
     return np.column_stack((xs, xe)).ravel(), np.column_stack((lo, hi)).ravel()
-
-
-def format_value(name: str, v) -> str:
-    """A metric for humans: seconds in ms/us, metres in mm, counts as integers."""
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "—"
-    base = name.split(".", 1)[0]
-    if base.endswith("_s"):
-        a = abs(v)
-        if a >= 1:
-            return f"{v:.3f} s"
-        if a >= 1e-3:
-            return f"{v * 1e3:.3f} ms"
-        return f"{v * 1e6:.1f} µs"
-    if base.endswith("_m"):
-        return f"{v * 1e3:.3f} mm"
-    if base.endswith("_rad"):
-        return f"{v * 1e3:.3f} mrad"
-    if base.endswith("_rad_s"):
-        return f"{v:.4f} rad/s"
-    if float(v).is_integer():
-        return f"{int(v)}"
-    return f"{v:.6g}"
 
 
 def jsonable(obj):

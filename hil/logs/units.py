@@ -1,0 +1,63 @@
+"""A metric's value for humans, by the unit its name ends in: the one formatter of ``hil check``, JUnit and the report.
+
+==============  =====================  =============================
+name ends in    unit                   shown as
+==============  =====================  =============================
+``_rad_s``      rad/s                  ``1.0000 rad/s``
+``_m_s``        m/s                    ``10.000 m/s``
+``_hz``         Hz                     ``1000.0 Hz``
+``_s``          s                      ``1.200 s``, ``3.400 ms``, ``56.0 µs``
+``_rad``        rad                    ``12.345 mrad``
+``_m``          m                      ``153.700 mm``
+(none)          count / ratio          ``3``, ``0.25``
+==============  =====================  =============================
+
+The longest suffix is tested first (``max_steer_rate_rad_s`` is a rate in
+rad/s, not a time). A qualified name (``period_jitter_p99_s.TRACKING_STATE@plant``)
+is formatted by its base.
+"""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["SUFFIXES", "unit_of", "format_value"]
+
+#: (suffix, unit), longest first: the order the suffixes are tried in.
+SUFFIXES = (("_rad_s", "rad/s"), ("_m_s", "m/s"), ("_hz", "Hz"), ("_rad", "rad"), ("_s", "s"), ("_m", "m"))
+
+
+def unit_of(name: str) -> str:
+    """The SI unit a metric name ends in (``""`` for counts)."""
+    base = name.split(".", 1)[0]
+    for suffix, unit in sorted(SUFFIXES, key=lambda su: -len(su[0])):
+        if base.endswith(suffix):
+            return unit
+    return ""
+
+
+def format_value(name: str, v) -> str:
+    """``v`` in the unit of metric ``name`` (see the module table); ``—`` for a missing value."""
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "—"
+    unit = unit_of(name)
+    if unit == "s":
+        a = abs(v)
+        if a >= 1:
+            return f"{v:.3f} s"
+        if a >= 1e-3:
+            return f"{v * 1e3:.3f} ms"
+        return f"{v * 1e6:.1f} µs"
+    if unit == "m":
+        return f"{v * 1e3:.3f} mm"
+    if unit == "rad":
+        return f"{v * 1e3:.3f} mrad"
+    if unit == "rad/s":
+        return f"{v:.4f} rad/s"
+    if unit == "m/s":
+        return f"{v:.3f} m/s"
+    if unit == "Hz":
+        return f"{v:.1f} Hz"
+    if float(v).is_integer():
+        return f"{int(v)}"
+    return f"{v:.6g}"
