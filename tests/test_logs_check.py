@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -139,3 +140,77 @@ def test_load_budget_from_file(tmp_path):
     b = load_budget(p)
     assert b.name == "nightly" and b.max_host_noise_p99_s == 0.002 and b.source == str(p)
     assert list(b.limits) == ["period_jitter_p99_s.TRACKING_STATE@plant"]
+
+
+# ------------------------------------------------------------------ budget mistakes are budget errors (exit 2, one line)
+
+@pytest.mark.parametrize("limits,msg", [
+    ("frames_lost = {}", "a range is"),
+    ("delay_fwd_p99_s = { min = 0.095, mx = 0.106 }", "'mx' is not min or max (did you mean max?)"),
+    ("delay_fwd_p99_s = { mn = 0.095, mx = 0.106 }", "'mn' is not min or max (did you mean min?)"),
+    ("frames_lost = { fwrd = 0 }", "does not name an item of frames_lost (fwd or back)"),
+    ('"frames_lost.fwrd" = 0', "does not name an item of frames_lost"),
+    ('"max_abs_ey_m.plant" = 0.2', "max_abs_ey_m has no per-item values"),
+    ("frames = 3", "frames is per item only"),
+    ('period_jitter_p99_s = { "TRACKING_STATE" = 1e-4 }', "MESSAGE@segment"),
+    ("max_abs_ey_m = nan", "finite number"),
+    ("max_abs_ey_m = true", "finite number"),
+    ("max_abs_ey_m = [0.1]", "finite number"),
+])
+def test_budget_mistakes_exit_2_with_one_line(run_folder, tmp_path, capsys, limits, msg):
+    b = _budget(tmp_path / "b.toml", f"[limits]\n{limits}\n")
+    with pytest.raises(ConfigError, match=re.escape(msg)):
+        load_budget(b)
+    assert main(["check", str(run_folder), "--budget", str(b)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and msg in err[0] and "MISSING" not in err[0]
+
+
+def test_per_item_limits_in_every_form_parse_alike():
+    a = parse_budget({"limits": {"frames_lost": {"fwd": 0, "back": {"max": 1}}, "deadline_misses.ecu": 0,
+                                 "period_jitter_p99_s": {"TRACKING_STATE@plant": {"min": 0, "max": 1e-4}}}})
+    assert a.limits == {"frames_lost.fwd": Limit(max=0.0), "frames_lost.back": Limit(max=1.0),
+                        "deadline_misses.ecu": Limit(max=0.0),
+                        "period_jitter_p99_s.TRACKING_STATE@plant": Limit(0.0, 1e-4)}
+
+
+def test_junit_escapes_names_and_control_characters_and_validates():
+    # A control character in a budget name made the XML not well-formed; XML specials must be escaped.
+    budget = parse_budget({"name": "slc <nightly> & \"co\" \x1b[1m\x07", "limits": {"frames_lost": 0}})
+    r = check_budget({"frames_lost": 2.0}, budget, run="run\x00<1>")
+    xml = junit_xml(r)
+    XSD.validate(xml)
+    suite = XSD.to_dict(xml)["testsuite"][0]
+    assert suite["@name"] == 'slc <nightly> & "co" \\x1b[1m\\x07'
+    assert "\x1b" not in xml and "\x07" not in xml and "\x00" not in xml
+
+
+def test_junit_files_validate_against_jenkins_junit10_xsd_and_testsuites_has_no_skipped(run_folder, tmp_path):
+    noisy = _budget(tmp_path / "noisy.toml", "max_host_noise_p99_s = 0.0001\n[limits]\nframes_lost = 0\n")
+    junit = tmp_path / "deep" / "er" / "j.xml"  # folders that do not exist yet
+    assert main(["check", str(run_folder), "--budget", str(noisy), "--junit", str(junit)]) == EXIT_NOT_JUDGED
+    XSD.validate(str(junit))
+    text = junit.read_text()
+    assert "<testsuites " in text and 'skipped="' not in text.split("<testsuite ")[0]
+    assert 'skipped="1"' in text.split("<testsuite ")[1].split(">")[0]
+
+
+def test_units_are_formatted_by_the_longest_suffix_everywhere():
+    from hil.logs.report import format_value as report_format
+    from hil.logs.units import format_value
+
+    assert format_value("max_steer_rate_rad_s", 1.0) == "1.0000 rad/s" == report_format("max_steer_rate_rad_s", 1.0)
+    assert format_value("delay_fwd_p99_s", 0.5) == "500.000 ms" and format_value("max_abs_ey_m", 0.1537) == "153.700 mm"
+    assert format_value("max_abs_steer_rad", 0.012) == "12.000 mrad" and format_value("frames_lost", 3.0) == "3"
+    r = check_budget({"max_steer_rate_rad_s": 1.0}, {"limits": {"max_steer_rate_rad_s": 0.5}})
+    assert r.checks[0].message == "measured 1.0000 rad/s > limit 0.5000 rad/s"
+    assert "1.0000 rad/s" in format_table(r) and "limit 0.5000 rad/s" in junit_xml(r)
+
+
+def test_assert_budget_creates_the_junit_folders(tmp_path, monkeypatch):
+    from hil.pytest_plugin import HilRun, assert_budget
+
+    monkeypatch.chdir(tmp_path)
+    run = HilRun(name="r", mode="lockstep", metrics={"frames_lost": 0.0})
+    assert_budget(run, {"limits": {"frames_lost": 0}}, junit="out/hil-budget.xml")
+    XSD.validate(str(tmp_path / "out" / "hil-budget.xml"))

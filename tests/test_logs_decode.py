@@ -10,6 +10,7 @@ import csv
 import io
 import json
 import math
+import re
 
 import can
 import cantools
@@ -294,3 +295,94 @@ def test_fuzz_cli_decode_on_random_bytes_never_tracebacks(tmp_path, capsys, data
         rc = main(["decode", str(p), "--out", str(tmp_path / "o.csv")])
         err = capsys.readouterr().err
         assert rc in (0, 2) and "Traceback" not in err
+
+
+# ------------------------------------------------------------------ typed, streamed, every output alike
+
+def _mux_log(tmp_path):
+    """A candump log of the MIXED DBC: multiplexed MUX frames of both multiplexer values, EXT, FLT."""
+    rows = []
+    for i in range(40):
+        sel = i % 2
+        payload = MIXED.get_message_by_name("MUX").encode({"sel": sel, "a" if sel == 0 else "b": (i * 37) % 300})
+        rows.append(f"(1700000000.{i * 1000:06d}) vcan0 06A#{payload.hex()}")
+        rows.append(f"(1700000000.{i * 1000 + 500:06d}) vcan1 80000064#{bytes([i, 2, 3, 4, 5, 6, 7, 8]).hex()}")
+    p = tmp_path / "mux.log"
+    p.write_text("\n".join(rows) + "\n")
+    dbc = tmp_path / "mixed.dbc"
+    dbc.write_text(MIXED_DBC)
+    return p, dbc
+
+
+def test_jsonl_multiplexed_integers_stay_integers_absent_signals_absent_extended_flagged(tmp_path):
+    p, dbc = _mux_log(tmp_path)
+    out = io.StringIO()
+    decode_log(p, out, jsonl=True, dbc=dbc)
+    lines = [json.loads(x) for x in out.getvalue().splitlines()]
+    meta = lines.pop()
+    assert meta["metadata"]["decoded"] == 80 and meta["metadata"]["damaged"] == {}
+    mux = [x for x in lines if x["message"] == "MUX"]
+    for i, rec in enumerate(mux):
+        sel = i % 2
+        assert set(rec["signals"]) == ({"sel", "a"} if sel == 0 else {"sel", "b"})  # no null for the absent one
+        ref = MIXED.get_message_by_name("MUX").decode(bytes.fromhex(
+            p.read_text().splitlines()[2 * i].split("#")[1]), decode_choices=False)
+        assert rec["signals"] == ref and all(type(rec["signals"][k]) is type(ref[k]) for k in ref)
+        assert rec["is_extended_id"] is False
+    ext = [x for x in lines if x["message"] == "EXT"]
+    assert ext and all(x["is_extended_id"] is True and x["id"] == 100 for x in ext)
+
+
+def test_csv_multiplexed_absent_cells_are_empty(tmp_path):
+    p, dbc = _mux_log(tmp_path)
+    out = io.StringIO()
+    decode_log(p, out, dbc=dbc)
+    rows = [r for r in csv.DictReader(io.StringIO(out.getvalue())) if r["message"] == "MUX"]
+    assert all((r["a"] == "") != (r["b"] == "") for r in rows)
+    assert all(r["a"] == "" or re.fullmatch(r"\d+", r["a"]) for r in rows)  # integers, not 12.0
+
+
+def test_streamed_decode_equals_one_shot_in_every_output(tmp_path, rig_mcap):
+    # Claim: chunking (a few hundred rows), spooling (columns found at the end) and a fixed
+    # --message plan change nothing: the CSV equals write_csv of the whole table byte for byte.
+    t, d = _decoded(rig_mcap)
+    whole = io.StringIO()
+    write_csv(d, whole)
+    for rows in (97, 1000, 10 ** 6):
+        out = io.BytesIO()
+        decode_log(rig_mcap, out, rows=rows)
+        assert out.getvalue().decode() == whole.getvalue(), rows
+    names = [m for m in sorted(d.messages, key=lambda m: DB.get_message_by_name(m).frame_id)]
+    fixed = io.BytesIO()
+    decode_log(rig_mcap, fixed, messages=names, rows=250)
+    assert fixed.getvalue().decode() == whole.getvalue()
+    jl = io.StringIO()
+    decode_log(rig_mcap, jl, jsonl=True, rows=333)
+    one = io.StringIO()
+    write_jsonl(d, one)
+    assert jl.getvalue().splitlines()[:-1] == one.getvalue().splitlines()
+
+
+def test_parquet_holds_the_csv_values_with_types_and_units(tmp_path, rig_mcap):
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "s.parquet"
+    assert main(["decode", str(rig_mcap), "--to", "parquet", "--out", str(out)]) == 0
+    t = pq.read_table(out)
+    csv_out = io.StringIO()
+    decode_log(rig_mcap, csv_out)
+    rows = list(csv.DictReader(io.StringIO(csv_out.getvalue())))
+    assert t.num_rows == len(rows)
+    assert t.schema.field("E_Y [m]").metadata == {b"unit": b"m"}
+    assert str(t.schema.field("TRACKING_STATE.STEP").type) == "int64"
+    ey = t.column("E_Y [m]").to_pylist()
+    ts = t.column("timestamp_s").to_pylist()
+    msg = t.column("message").to_pylist()
+    for i in range(0, len(rows), 37):
+        assert repr(ts[i]) == rows[i]["timestamp_s"] and msg[i] == rows[i]["message"]
+        assert (ey[i] is None and rows[i]["E_Y [m]"] == "") or repr(ey[i]) == rows[i]["E_Y [m]"]
+
+
+def test_cli_parquet_needs_an_output_file(tmp_path, rig_mcap, capsys):
+    assert main(["decode", str(rig_mcap), "--to", "parquet"]) == 2
+    assert "needs --out" in capsys.readouterr().err

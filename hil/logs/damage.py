@@ -146,7 +146,7 @@ class ReadStats:
         out = list(self.problems)
         if self.damaged:
             per = ", ".join(f"{reason} {n}" for reason, n in sorted(self.damaged.items(), key=lambda kv: -kv[1]))
-            first = "; ".join(f"{where}: {reason} ({text!r})" for where, text, reason in self.examples)
+            first = "; ".join(f"{where}: {reason} ('{text}')" for where, text, reason in self.examples)
             out.append(f"{clean(path, 200)}: skipped {self.skipped_lines} damaged record(s) ({per})"
                        + (f"; first: {first}" if first else ""))
         return out

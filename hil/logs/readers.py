@@ -200,7 +200,7 @@ def no_frames_error(path, stats: ReadStats | None = None, *, filtered: bool = Fa
             first = ""
             if stats.examples:
                 where, line, reason = stats.examples[0]
-                first = f", first {where}: {line!r} ({reason})"
+                first = f", first {where}: '{line}' ({reason})"
             parts.append(f"skipped {stats.skipped_lines} damaged record(s): {per}{first}")
         parts += [p.split(": ", 1)[-1] for p in stats.problems[:1]]
         text += " (" + "; ".join(parts) + ")"

@@ -17,8 +17,10 @@ soon as it yields more frames than it was handed records.
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -30,7 +32,7 @@ from hil.logs.damage import ReadStats, frame_damage
 from hil.logs.frames import FrameTable, FrameTableBuilder
 
 __all__ = ["CHUNK_ROWS", "DEFAULT_CHANNEL_SEGMENTS", "LogFrame", "LogReader", "ProgressGuard", "parse_channel_map",
-           "select_rows", "as_set"]
+           "select_rows", "as_set", "quiet_logger"]
 
 #: Frames per chunk of :meth:`LogReader.chunks` (about 3 MB of columns).
 CHUNK_ROWS = 32768
@@ -93,6 +95,19 @@ def select_rows(table: FrameTable, segments: set | None, ids: set | None) -> Fra
     if ids is not None:
         keep &= np.isin(table.arbitration_id, np.fromiter(ids, dtype=np.uint32, count=len(ids)))
     return table if keep.all() else table.take(keep)
+
+
+@contextmanager
+def quiet_logger(name: str):
+    """Drop the log records of logger ``name`` while reading (python-can warns per damaged record, with its
+    raw text; the reader counts and shows them itself, escaped)."""
+    log = logging.getLogger(name)
+    drop = logging.Filter(name="\0")  # matches no logger name: filters every record
+    log.addFilter(drop)
+    try:
+        yield
+    finally:
+        log.removeFilter(drop)
 
 
 class ProgressGuard:

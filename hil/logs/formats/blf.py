@@ -36,7 +36,7 @@ import can
 
 from hil.errors import LogError
 from hil.logs.damage import one_line
-from hil.logs.formats.base import LogReader, ProgressGuard
+from hil.logs.formats.base import LogReader, ProgressGuard, quiet_logger
 
 __all__ = ["BlfLogReader", "BlfStream", "MAX_OBJECT", "MAX_CONTAINER"]
 
@@ -196,7 +196,7 @@ class BlfLogReader(LogReader):
             fh = open(self.path, "rb")
         except OSError as exc:
             raise LogError(f"cannot open {self.path}: {exc.strerror or exc}") from None
-        with fh:
+        with fh, quiet_logger("can.io.blf"):
             actual = os.fstat(fh.fileno()).st_size
             stream = BlfStream(fh, self.stats, self.path)
             try:

@@ -30,7 +30,7 @@ import can
 
 from hil.errors import LogError
 from hil.logs.damage import one_line
-from hil.logs.formats.base import LogReader, ProgressGuard
+from hil.logs.formats.base import LogReader, ProgressGuard, quiet_logger
 
 __all__ = ["PASS", "SKIP", "MAX_LINE", "TextFeed", "PythonCanTextReader"]
 
@@ -152,7 +152,7 @@ class PythonCanTextReader(LogReader):
             raise LogError(f"{self.path}: not a {self.format} file ({one_line(exc)})") from None
 
     def messages_of_file(self) -> Iterator[can.Message]:
-        with self._open() as fh:
+        with self._open() as fh, quiet_logger(self.reader_class.__module__):
             feed = TextFeed(fh, self.classify, self.stats)
             guard = ProgressGuard(lambda: feed.frame_lines, f"python-can's {self.reader_class.__name__}")
             it = iter(self._new_reader(feed))
