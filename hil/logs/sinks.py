@@ -163,8 +163,7 @@ class CsvSink:
                 pieces.append(cell)
                 empty = 0
             pieces.append(T.const("," * empty + "\n"))
-            data, lens = T.lines(pieces, n)
-            parts.append((data, lens, g.rows))
+            parts.append((T.lines(pieces, n), g.rows))
         _out(self.fh, T.interleave(parts, chunk.n))
         self.rows += chunk.n
 
@@ -202,8 +201,7 @@ class JsonlSink:
                                         ("null",) * 3).when(here)]
             pieces.append(T.const('},"units":' + json.dumps(dict(zip(g.signals, g.units)), separators=(",", ":"))
                                   + "}\n"))
-            data, lens = T.lines(pieces, g.rows.size)
-            parts.append((data, lens, g.rows))
+            parts.append((T.lines(pieces, g.rows.size), g.rows))
         _out(self.fh, T.interleave(parts, chunk.n))
         self.rows += chunk.n
 

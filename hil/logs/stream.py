@@ -28,7 +28,10 @@ from hil.logs.sinks import CsvSink, JsonlSink, ParquetSink, chunk_of, plan_colum
 __all__ = ["DECODE_ROWS", "OUTPUTS", "DecodeSummary", "decode_log"]
 
 #: Frames decoded per chunk (bounds the memory of the decoded columns).
-DECODE_ROWS = 16384
+DECODE_ROWS = 8192
+#: The same for Parquet: one row group per chunk, and a Parquet writer keeps every row group's
+#: metadata until it closes, so fewer, larger row groups hold less.
+PARQUET_ROWS = 32768
 #: Output formats of :func:`decode_log`.
 OUTPUTS = ("csv", "jsonl", "parquet")
 
@@ -110,7 +113,7 @@ class _Spool:
 
 
 def decode_log(path, out, *, dbc=None, jsonl: bool = False, to: str | None = None, segments=None, messages=None,
-               format: str | None = None, channel_map=None, rows: int = DECODE_ROWS) -> DecodeSummary:
+               format: str | None = None, channel_map=None, rows: int | None = None) -> DecodeSummary:
     """Decode a log of any format to CSV, JSON lines or Parquet, a chunk at a time.
 
     Parameters
@@ -138,6 +141,7 @@ def decode_log(path, out, *, dbc=None, jsonl: bool = False, to: str | None = Non
     to = "jsonl" if jsonl else (to or "csv")
     if to not in OUTPUTS:
         raise DbcError(f"unknown output {to!r}; choose one of {', '.join(OUTPUTS)}")
+    rows = rows or (PARQUET_ROWS if to == "parquet" else DECODE_ROWS)
     with open_log(path, format=format, channel_map=channel_map) as reader:
         decoder = Decoder(dbc_for(reader, dbc))
         wanted = [decoder.by_name(m).name for m in messages] if messages else None

@@ -74,19 +74,19 @@ def _digit_matrix(mag: np.ndarray, width: int | None = None) -> tuple[np.ndarray
     out = np.empty((n, w), dtype=np.uint8)
     if n and int(mag.max()) < (1 << 62):
         v = mag.astype(np.int64)
+        ndig = np.searchsorted(_POW10[1:], v, side="right") + 1
         for j in range(w - 4, -1, -4):
             out[:, j: j + 4] = _QUADS[v % 10000]
             if j:
-                v //= 10000
-    else:
-        v = mag.astype(np.uint64)
-        for j in range(w - 4, -1, -4):
-            out[:, j: j + 4] = _QUADS[(v % np.uint64(10000)).astype(np.int64)]
-            v //= np.uint64(10000)
+                v = v // 10000
+        return out, np.arange(w) >= (w - ndig)[:, None]
+    v = mag.astype(np.uint64)
+    for j in range(w - 4, -1, -4):
+        out[:, j: j + 4] = _QUADS[(v % np.uint64(10000)).astype(np.int64)]
+        v //= np.uint64(10000)
     nz = out != 48
     first = np.where(nz.any(axis=1), nz.argmax(axis=1), w - 1)
-    keep = np.arange(w) >= first[:, None]
-    return out, keep
+    return out, np.arange(w) >= first[:, None]
 
 
 def ints(values: np.ndarray) -> Piece:
@@ -97,9 +97,13 @@ def ints(values: np.ndarray) -> Piece:
         return Piece(digits, keep)
     neg = v < 0
     mag = np.where(neg, -(v + 1), v).astype(np.uint64) + neg.astype(np.uint64)  # |v| without overflow at int64 min
-    digits, keep = _digit_matrix(mag)
-    sign = np.full((v.size, 1), ord("-"), dtype=np.uint8)
-    return Piece(np.hstack((sign, digits)), np.hstack((neg[:, None], keep)))
+    digits, lead = _digit_matrix(mag)
+    n, w = digits.shape
+    data = np.empty((n, w + 1), dtype=np.uint8)
+    keep = np.empty((n, w + 1), dtype=bool)
+    data[:, 0], keep[:, 0] = 45, neg
+    data[:, 1:], keep[:, 1:] = digits, lead
+    return Piece(data, keep)
 
 
 def decimals_of(x: float) -> int:
@@ -123,33 +127,35 @@ def floats(values: np.ndarray, k: int, nonfinite=("nan", "inf", "-inf")) -> Piec
     v = np.asarray(values, dtype=np.float64)
     n = v.size
     k = int(min(max(k, 0), 15))
+    p10 = float(10 ** k)
     a = np.abs(v)
     with np.errstate(invalid="ignore", over="ignore"):
-        scaled = np.rint(a * float(10 ** k))
-        ok = np.isfinite(v) & (scaled < _LIMIT) & (((a >= 1e-4) & (a < 1e16)) | (v == 0))
-        ok &= np.where(ok, scaled, 0) / float(10 ** k) == np.where(ok, a, 0)
-    N = np.where(ok, scaled, 0).astype(np.int64)
+        scaled = np.rint(a * p10)
+        ok = (scaled < _LIMIT) & (((a >= 1e-4) & (a < 1e16)) | (v == 0))  # NaN and inf fail the first test
+        ok &= np.where(ok, scaled, 0.0) / p10 == np.where(ok, a, 0.0)
+    N = np.where(ok, scaled, 0.0).astype(np.int64)
     width = _width(N, k + 1)
     digits, lead = _digit_matrix(N, width)
-    # the point goes before the last k digits; at least one digit before it and one after
-    point = width - k
-    int_part, frac = digits[:, :point], digits[:, point:]
-    keep_int = lead[:, :point] | (np.arange(point) == point - 1)
+    point = width - k  # the point goes before the last k digits: one digit at least on each side
+    kk = max(k, 1)
+    data = np.empty((n, point + 2 + kk), dtype=np.uint8)
+    keep = np.empty(data.shape, dtype=bool)
+    data[:, 0], keep[:, 0] = 45, np.signbit(v)
+    data[:, 1: point + 1], keep[:, 1: point + 1] = digits[:, :point], lead[:, :point]
+    keep[:, point] = True
+    data[:, point + 1], keep[:, point + 1] = 46, True
     if k:
+        frac = digits[:, point:]
         nz = frac != 48
         last = np.where(nz.any(axis=1), k - 1 - nz[:, ::-1].argmax(axis=1), 0)
-        keep_frac = np.arange(k) <= last[:, None]
+        data[:, point + 2:], keep[:, point + 2:] = frac, np.arange(k) <= last[:, None]
     else:
-        frac = np.full((n, 1), 48, dtype=np.uint8)
-        keep_frac = np.ones((n, 1), dtype=bool)
-    sign = np.signbit(v)[:, None]
-    data = np.hstack((np.full((n, 1), 45, np.uint8), int_part, np.full((n, 1), 46, np.uint8), frac))
-    keep = np.hstack((sign, keep_int, np.ones((n, 1), dtype=bool), keep_frac)) & ok[:, None]
+        data[:, point + 2], keep[:, point + 2] = 48, True
+    keep &= ok[:, None]
     slow = np.flatnonzero(~ok)
     if slow.size:  # repr of each distinct value once (recorded signals repeat their values)
         uniq, inv = np.unique(v[slow], return_inverse=True)
-        texts = [_repr(x, nonfinite) for x in uniq.tolist()]
-        data, keep = _patch(data, keep, slow, [texts[i] for i in inv.tolist()])
+        data, keep = _patch(data, keep, slow, [_repr(x, nonfinite) for x in uniq.tolist()], inv)
     return Piece(data, keep)
 
 
@@ -159,15 +165,16 @@ def _repr(x: float, nonfinite) -> str:
     return nonfinite[0] if x != x else (nonfinite[1] if x > 0 else nonfinite[2])
 
 
-def _patch(data: np.ndarray, keep: np.ndarray, rows: np.ndarray, texts: list[str]):
-    """Rows ``rows`` replaced by ``texts`` (left-aligned, the matrix widened if needed)."""
+def _patch(data: np.ndarray, keep: np.ndarray, rows: np.ndarray, texts: list[str], which: np.ndarray):
+    """Rows ``rows`` replaced by ``texts[which]`` (left-aligned, the matrix widened if needed)."""
     width = max(max(map(len, texts)), data.shape[1])
     if width > data.shape[1]:
         pad = width - data.shape[1]
         data = np.hstack((data, np.zeros((data.shape[0], pad), np.uint8)))
         keep = np.hstack((keep, np.zeros((keep.shape[0], pad), bool)))
-    blob = np.frombuffer("".join(t.ljust(width, "\0") for t in texts).encode("latin-1"), dtype=np.uint8)
-    data[rows] = blob.reshape(rows.size, width)
+    blob = "".join(t.ljust(width, "\0") for t in texts).encode("latin-1")
+    table = np.frombuffer(blob, dtype=np.uint8).reshape(len(texts), width)
+    data[rows] = table[which]
     keep[rows] = data[rows] != 0
     return data, keep
 
@@ -182,27 +189,31 @@ def names(codes: np.ndarray, table: list[str]) -> Piece:
     return Piece(lut[c], np.arange(width) < lens[c][:, None])
 
 
-def lines(pieces: list[Piece], n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` lines of the pieces in order: ``(bytes of every line, in order; length of each line)``."""
+def lines(pieces: list[Piece], n: int) -> np.ndarray:
+    """``n`` lines of the pieces in order: the bytes of every line, in order."""
     if n == 0:
-        return np.zeros(0, np.uint8), np.zeros(0, np.int64)
-    data = np.hstack([np.broadcast_to(p.data, (n, p.data.shape[1])) for p in pieces])
-    keep = np.hstack([np.broadcast_to(p.keep, (n, p.keep.shape[1])) for p in pieces])
-    return data[keep], keep.sum(axis=1)
+        return np.zeros(0, np.uint8)
+    width = sum(p.data.shape[1] for p in pieces)
+    data = np.empty((n, width), dtype=np.uint8)
+    keep = np.empty((n, width), dtype=bool)
+    c = 0
+    for p in pieces:
+        w = p.data.shape[1]
+        data[:, c: c + w], keep[:, c: c + w] = p.data, p.keep
+        c += w
+    return data[keep]
 
 
-def interleave(groups: list[tuple[np.ndarray, np.ndarray, np.ndarray]], total: int) -> bytes:
-    """Lines of several groups ``(bytes, line lengths, output row of each line)`` merged into row order."""
+def interleave(groups: list[tuple[np.ndarray, np.ndarray]], total: int) -> bytes:
+    """Lines of several groups ``(bytes of the group's lines, output row of each line)`` merged into row order.
+
+    Every line ends with a newline (the last piece of a line is one).
+    """
     if not groups:
         return b""
     if len(groups) == 1:
         return groups[0][0].tobytes()
-    blob = np.concatenate([g[0] for g in groups])
-    lens = np.concatenate([g[1] for g in groups])
-    starts = np.concatenate(([0], np.cumsum(lens)[:-1]))
-    where = np.empty(total, dtype=np.int64)
-    where[np.concatenate([g[2] for g in groups])] = np.arange(total)
-    lens_o, starts_o = lens[where], starts[where]
-    out_starts = np.concatenate(([0], np.cumsum(lens_o)[:-1]))
-    idx = np.repeat(starts_o - out_starts, lens_o) + np.arange(int(lens_o.sum()))
-    return blob[idx].tobytes()
+    out = np.empty(total, dtype=object)
+    for blob, rows in groups:
+        out[rows] = blob.tobytes().split(b"\n")[:-1]
+    return b"\n".join(out.tolist()) + b"\n"

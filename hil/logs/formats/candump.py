@@ -40,8 +40,8 @@ __all__ = ["CandumpLogReader", "CandumpWriter", "candump_line", "CAN_ERR_FLAG", 
 
 CAN_ERR_FLAG = 0x20000000
 CAN_ERR_BUSERROR = 0x00000080
-#: Bytes read per block (about 32,000 rig lines).
-BLOCK_BYTES = 1 << 20 | 1 << 19
+#: Bytes read per block (about 11,000 rig lines).
+BLOCK_BYTES = 1 << 19
 #: A line longer than this is damaged without being parsed [bytes] (a 64-byte CAN FD line is ~170).
 MAX_LINE = 1024
 
@@ -83,6 +83,8 @@ class _Codes:
 
 #: Distinct line layouts tried vectorized per block (the rest go through the full grammar one by one).
 MAX_SHAPES = 16
+#: Lines gathered into one byte matrix at a time.
+SHAPE_ROWS = 4096
 
 
 def _shape_of(line: bytes):
@@ -121,12 +123,14 @@ def _fast_lines(a: np.ndarray, s: np.ndarray, e: np.ndarray, buf: bytes, codes: 
             tried[i0] = True
             continue
         rows = todo[length[todo] == shape[0]]
-        ok, cols = _parse_shape(a, s[rows], shape, codes)
         tried[rows] = True
         tried[i0] = True
-        if cols is not None:
-            done[rows[ok]] = True
-            parts.append((rows[ok], cols))
+        for b in range(0, rows.size, SHAPE_ROWS):  # bounded gathers: rows x width bytes at a time
+            part = rows[b: b + SHAPE_ROWS]
+            ok, cols = _parse_shape(a, s[part], shape, codes)
+            if cols is not None:
+                done[part[ok]] = True
+                parts.append((part[ok], cols))
     if not parts:
         return done, None
     if len(parts) == 1:
@@ -139,7 +143,7 @@ def _fast_lines(a: np.ndarray, s: np.ndarray, e: np.ndarray, buf: bytes, codes: 
 def _parse_shape(a: np.ndarray, s: np.ndarray, shape, codes: _Codes):
     """Lines starting at ``s`` that all have ``shape``: validity per line, and the columns of the valid ones."""
     L, close, dot, space, hash_ = shape
-    m = a[s[:, None] + np.arange(L)]
+    m = a[s[:, None].astype(np.int32) + np.arange(L, dtype=np.int32)] if a.size < (1 << 31) else a[s[:, None] + np.arange(L)]
     d = m.astype(np.int16) - 48
     ok = (m[:, 0] == 40) & (m[:, close] == 41) & (m[:, close + 1] == 32) & (m[:, space] == 32) & (m[:, hash_] == 35)
     sec_d, frac_d = d[:, 1:dot], d[:, dot + 1: close]
