@@ -1,29 +1,36 @@
-"""Benchmark: decode throughput of the rig's MCAP, and ``hil report`` on a 10-minute 1 kHz run.
+"""Benchmark: streaming ``hil decode`` of a 1 M-frame candump to CSV and Parquet, against python-can + cantools.
 
-    python3 benchmarks/bench_decode.py [--minutes 10] [--cache out/bench] [--repeat 3] [--json FILE]
+    python3 benchmarks/bench_decode.py [--frames 1000000] [--cache out/bench] [--rounds 3] [--json FILE]
+    python3 benchmarks/bench_decode.py --mcap-minutes 10 [--cache out/bench]   # the rig's MCAP: decode, report
 
-The run is synthetic but real: hil.logs.synth drives the rig's plant, ECU
-and gateway objects in simulated time (a 0.1 s +- 5 ms uniform forward delay,
-wake jitter on both nodes) for ``minutes`` at 1 kHz and RunLogWriter logs
-both segments and the timing channels -- about 6,700 frames per second of run,
-so 4.0 M frames for 10 minutes. Writing it takes minutes; it is cached under
-``--cache`` and reused.
+The log is the rig's own traffic: :func:`hil.logs.synth.simulate_realtime_run`
+drives the plant, ECU and gateway objects in simulated time (0.1 s +- 5 ms
+forward delay, wake jitter on both nodes), ``hil export --to candump`` writes
+it as ``candump -L`` and the first ``--frames`` lines are kept (~47 MB for
+1 M frames). It is cached under ``--cache``.
 
-Measured (wall time, best of ``--repeat``):
+Each round runs, one after the other in fresh processes (so each peak RSS is
+its own, read with ``wait4``), on the same machine under the same load:
 
-``decode``
-    ``hil decode RUN.mcap --out FILE.csv`` as a function (read, decode every
-    frame with the attached DBC, write the CSV): frames per second.
-    Goal (issue 4): >= 100,000 frames/s.
-``read`` / ``decode only``
-    Its parts: MCAP -> columns, and the vectorized DBC decoding.
-``cantools per frame``
-    The baseline the vectorized decoder replaces: ``Message.decode`` frame by
-    frame (``decode_choices=False``) on a 200,000-frame sample, extrapolated.
-``report``
-    ``hil report RUN`` as a function (analysis of every frame and timing batch,
-    the offline simulation, four PNG plots, report.html): seconds.
-    Goal (issue 4): < 30 s for the 10-minute run.
+``baseline``
+    ``can.LogReader`` + cantools ``Message.decode(decode_choices=False)`` per
+    frame + ``csv.writer``: the loop a user writes without hil.
+``csv`` / ``parquet``
+    ``hil decode LOG --out FILE`` (``--to parquet``), the command as shipped.
+
+``csv (pipeline)``
+    The same decode as a function in a bare process: the pipeline's own peak
+    RSS, without what ``hil``'s command-line parser imports for every command.
+
+Reported per variant: best and median frames/s over the rounds, peak RSS,
+and the ratio of each hil variant to the baseline *of the same round*
+(medians). Goals (issue 11): >= 300,000 frames/s, i.e. >= 3x the baseline
+measured in the same run, and <= 100 MB peak RSS.
+
+``--mcap-minutes N`` instead times, on a synthetic N-minute 1 kHz run of the
+rig (MCAP, ~6,700 frames per second of run, cached), the streaming decode of
+the MCAP to CSV and ``hil report`` (analysis, offline simulation, plots,
+report.html), each in a fresh process.
 """
 
 from __future__ import annotations
@@ -32,10 +39,13 @@ import argparse
 import json
 import os
 import platform
+import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 
-SCENARIO = """name = "bench_10min"
+SCENARIO = """name = "bench_decode"
 description = "Single lane change at 10 m/s, modified CDOB + PID, 0.1 s +- 5 ms forward delay"
 [path]
 maneuver = "single_lane_change"
@@ -47,99 +57,125 @@ fwd = { kind = "uniform", min_s = 0.095, max_s = 0.105 }
 back = { kind = "constant", delay_s = 0.0005 }
 """
 
+BASELINE = r"""
+import can, csv, sys
+from hil.can.codec import load_dbc
+by = {(m.frame_id, m.is_extended_frame): m for m in load_dbc().messages}
+with open(sys.argv[2], "w", newline="") as fh:
+    w = csv.writer(fh)
+    w.writerow(["timestamp_s", "channel", "message", "signals..."])
+    for msg in can.LogReader(sys.argv[1]):
+        m = by.get((msg.arbitration_id, msg.is_extended_id))
+        if m is None or len(msg.data) != m.length:
+            continue
+        w.writerow([msg.timestamp, msg.channel, m.name, *m.decode(msg.data, decode_choices=False).values()])
+"""
 
-def make_run(cache: Path, minutes: float) -> Path:
-    """The cached synthetic run (written on first use)."""
+
+def make_log(cache: Path, frames: int) -> Path:
+    """The cached candump of ``frames`` rig frames (written on first use)."""
+    from hil.logs.export import export_log
     from hil.logs.synth import simulate_realtime_run
 
     cache.mkdir(parents=True, exist_ok=True)
-    path = cache / f"run_{minutes:g}min.mcap"
+    path = cache / f"rig_{frames}.log"
     if path.exists():
         return path
-    scen = cache / "bench_10min.toml"
+    scen = cache / "bench_decode.toml"
     scen.write_text(SCENARIO)
+    mcap = cache / f"rig_{frames}.mcap"
     t = time.perf_counter()
-    n = round(minutes * 60_000)
-    tmp = path.with_suffix(".part.mcap")
-    syn = simulate_realtime_run(scen, tmp, n_steps=n, seed=1, t0_s=1.7e9, plant_wake_max_s=100e-6,
-                                ecu_wake_max_s=150e-6)
-    tmp.replace(path)
-    print(f"wrote {path}: {sum(syn.frames.values())} frames, {n} steps in {time.perf_counter() - t:.0f} s")
+    if not mcap.exists():
+        simulate_realtime_run(scen, mcap, n_steps=int(frames / 6.3) + 1000, seed=1, t0_s=1.7e9,
+                              plant_wake_max_s=100e-6, ecu_wake_max_s=150e-6)
+    full = cache / f"rig_{frames}_full.log"
+    export_log(mcap, "candump", full)
+    with open(full, "rb") as src, open(path.with_suffix(".part"), "wb") as dst:
+        for i, line in enumerate(src):
+            if i >= frames:
+                break
+            dst.write(line)
+    path.with_suffix(".part").replace(path)
+    full.unlink()
+    print(f"wrote {path}: {frames} frames, {path.stat().st_size / 1e6:.1f} MB in {time.perf_counter() - t:.0f} s")
     return path
 
 
-def best(fn, repeat: int):
-    times, out = [], None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), times, out
+def timed(cmd: list[str]) -> tuple[float, float]:
+    """Wall time [s] and peak RSS [MB] of one child process (which must succeed)."""
+    t = time.perf_counter()
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(p.pid, 0)
+    dt = time.perf_counter() - t
+    err = p.stderr.read().decode(errors="replace")
+    p.stderr.close()
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{err}")
+    return dt, usage.ru_maxrss / 1024
+
+
+def mcap_run(args) -> None:
+    """Decode and report of a synthetic N-minute run of the rig, each in a fresh process."""
+    from hil.logs.synth import simulate_realtime_run
+
+    args.cache.mkdir(parents=True, exist_ok=True)
+    path = args.cache / f"run_{args.mcap_minutes:g}min.mcap"
+    if not path.exists():
+        scen = args.cache / "bench_decode.toml"
+        scen.write_text(SCENARIO)
+        tmp = path.with_suffix(".part.mcap")
+        simulate_realtime_run(scen, tmp, n_steps=round(args.mcap_minutes * 60_000), seed=1, t0_s=1.7e9,
+                              plant_wake_max_s=100e-6, ecu_wake_max_s=150e-6)
+        tmp.replace(path)
+    for name, cmd in (("decode MCAP to CSV", ["decode", str(path), "--out", str(args.cache / "mcap.csv")]),
+                      ("report", ["report", str(path), "--out", str(args.cache / "report")])):
+        for r in range(args.rounds):
+            dt, rss = timed([sys.executable, "-m", "hil.cli.main", *cmd])
+            print(f"{name}: {dt:.2f} s, RSS {rss:.0f} MB (round {r + 1}, load {os.getloadavg()[0]:.1f})", flush=True)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--frames", type=int, default=1_000_000)
     ap.add_argument("--cache", type=Path, default=Path("out/bench"))
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--mcap-minutes", type=float, default=None)
     args = ap.parse_args()
+    if args.mcap_minutes:
+        mcap_run(args)
+        return
 
-    from hil.can.codec import load_dbc
-    from hil.logs.analysis import analyse_run
-    from hil.logs.decode import Decoder, decode_log
-    from hil.logs.readers import open_log
-    from hil.logs.report import write_report
-
-    path = make_run(args.cache, args.minutes)
-    out_csv = args.cache / "decoded.csv"
-
-    def decode():
-        with open(out_csv, "w", encoding="utf-8") as fh:
-            return decode_log(path, fh)
-
-    t_dec, all_dec, summary = best(decode, args.repeat)
-    n = summary.frames
-
-    def read():
-        with open_log(path) as r:
-            return r.table()
-
-    t_read, _, table = best(read, args.repeat)
-    db = load_dbc()
-    dec = Decoder(db)
-    t_only, _, _ = best(lambda: dec.decode_table(table), args.repeat)
-    # cantools, frame by frame, on a sample
-    k = min(n, 200_000)
-    by_id = {(m.frame_id): m for m in db.messages}
-    datas = [(int(table.arbitration_id[i]), table.data(i)) for i in range(k)]
-    t0 = time.perf_counter()
-    for fid, d in datas:
-        m = by_id.get(fid)
-        if m is not None and len(d) == m.length:
-            m.decode(d, decode_choices=False)
-    t_cantools = (time.perf_counter() - t0) * n / k
-    size = os.path.getsize(path)
-    print(f"run: {path} ({n} frames, {size / 1e6:.0f} MB)")
-    print(f"decode to CSV : {t_dec:6.2f} s  -> {n / t_dec:10,.0f} frames/s   (all: {', '.join(f'{x:.2f}' for x in all_dec)})")
-    print(f"  read MCAP   : {t_read:6.2f} s  -> {n / t_read:10,.0f} frames/s")
-    print(f"  decode only : {t_only:6.2f} s  -> {n / t_only:10,.0f} frames/s")
-    print(f"  cantools/frame (extrapolated): {t_cantools:6.2f} s -> {n / t_cantools:10,.0f} frames/s")
-
-    def report():
-        a = analyse_run(path)
-        return write_report(a, args.cache / "report")
-
-    t_rep, all_rep, page = best(report, max(1, args.repeat - 1))
-    print(f"report        : {t_rep:6.2f} s (all: {', '.join(f'{x:.2f}' for x in all_rep)}) -> {page}")
-    result = {
-        "frames": n, "mcap_bytes": size, "minutes": args.minutes,
-        "decode_csv_s": t_dec, "decode_csv_frames_per_s": n / t_dec, "decode_csv_all_s": all_dec,
-        "read_s": t_read, "read_frames_per_s": n / t_read, "decode_only_s": t_only,
-        "decode_only_frames_per_s": n / t_only, "cantools_per_frame_s_extrapolated": t_cantools,
-        "report_s": t_rep, "report_all_s": all_rep,
-        "python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
+    log = make_log(args.cache, args.frames)
+    hil = [sys.executable, "-m", "hil.cli.main", "decode", str(log)]
+    pipeline = ("import sys\nfrom hil.logs.stream import decode_log\n"
+                "with open(sys.argv[2], 'wb') as fh:\n    decode_log(sys.argv[1], fh)\n")
+    variants = {
+        "baseline": [sys.executable, "-c", BASELINE, str(log), str(args.cache / "baseline.csv")],
+        "csv": hil + ["--out", str(args.cache / "decoded.csv")],
+        "parquet": hil + ["--to", "parquet", "--out", str(args.cache / "decoded.parquet")],
+        "csv (pipeline)": [sys.executable, "-c", pipeline, str(log), str(args.cache / "decoded2.csv")],
     }
+    runs: dict[str, list] = {k: [] for k in variants}
+    loads = []
+    for r in range(args.rounds):
+        loads.append(os.getloadavg()[0])
+        for name, cmd in variants.items():
+            dt, rss = timed(cmd)
+            runs[name].append((dt, rss))
+            print(f"round {r + 1}: {name:14s} {dt:6.2f} s  {args.frames / dt:10,.0f} frames/s  RSS {rss:5.0f} MB"
+                  f"  (load {os.getloadavg()[0]:.1f})", flush=True)
+    result = {"frames": args.frames, "log_bytes": log.stat().st_size, "rounds": args.rounds,
+              "load_avg_1min": loads, "python": platform.python_version(), "cpus": os.cpu_count()}
+    for name, rs in runs.items():
+        rates = [args.frames / dt for dt, _ in rs]
+        result[name] = {"frames_per_s_best": max(rates), "frames_per_s_median": statistics.median(rates),
+                        "peak_rss_mb_max": max(rss for _, rss in rs), "wall_s": [dt for dt, _ in rs]}
+    for name in ("csv", "parquet", "csv (pipeline)"):
+        ratios = [b[0] / h[0] for b, h in zip(runs["baseline"], runs[name])]
+        result[name]["ratio_to_baseline_median"] = statistics.median(ratios)
+        result[name]["ratio_to_baseline_per_round"] = ratios
+    print(json.dumps(result, indent=2))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")
