@@ -51,7 +51,7 @@ def test_budget_file_forms_and_mistakes():
     assert b.limits == {"frames_lost": Limit(max=0.0), "delay_fwd_p99_s": Limit(0.009, 0.013),
                         "period_jitter_p99_s.TRACKING_STATE@plant": Limit(max=1e-4)}
     for bad, msg in (({"limits": {}}, "at least one"), ({"limits": {"frames_lots": 0}}, "did you mean frames_lost"),
-                     ({"limits": {"frames_lost": "0"}}, "finite number"), ({"frames_lost": 0}, "unknown key"),
+                     ({"limits": {"frames_lost": "0"}}, "must be a number"), ({"frames_lost": 0}, "unknown key"),
                      ({"limits": {"delay_fwd_p99_s": {"min": 2, "max": 1}}}, "min 2 > max 1"),
                      ({"max_host_noise_p99_s": -1, "limits": {"frames_lost": 0}}, "> 0")):
         with pytest.raises(ConfigError, match=msg):
@@ -145,17 +145,18 @@ def test_load_budget_from_file(tmp_path):
 # ------------------------------------------------------------------ budget mistakes are budget errors (exit 2, one line)
 
 @pytest.mark.parametrize("limits,msg", [
-    ("frames_lost = {}", "a range is"),
-    ("delay_fwd_p99_s = { min = 0.095, mx = 0.106 }", "'mx' is not min or max (did you mean max?)"),
-    ("delay_fwd_p99_s = { mn = 0.095, mx = 0.106 }", "'mn' is not min or max (did you mean min?)"),
+    ("frames_lost = {}", "[limits].frames_lost: a range needs min, max or both"),
+    ("delay_fwd_p99_s = { min = 0.095, mx = 0.106 }", "[limits].delay_fwd_p99_s: unknown key(s) mx; allowed: max, min"),
+    ("delay_fwd_p99_s = { mn = 0.095, mx = 0.106 }", "unknown key(s) mn, mx; allowed: max, min"),
     ("frames_lost = { fwrd = 0 }", "does not name an item of frames_lost (fwd or back)"),
     ('"frames_lost.fwrd" = 0', "does not name an item of frames_lost"),
     ('"max_abs_ey_m.plant" = 0.2', "max_abs_ey_m has no per-item values"),
     ("frames = 3", "frames is per item only"),
     ('period_jitter_p99_s = { "TRACKING_STATE" = 1e-4 }', "MESSAGE@segment"),
-    ("max_abs_ey_m = nan", "finite number"),
-    ("max_abs_ey_m = true", "finite number"),
-    ("max_abs_ey_m = [0.1]", "finite number"),
+    ("max_abs_ey_m = nan", "[limits].max_abs_ey_m must be finite, got nan"),
+    ("max_abs_ey_m = true", "[limits].max_abs_ey_m must be a number, got True"),
+    ("max_abs_ey_m = [0.1]", "[limits].max_abs_ey_m must be a number, got [0.1]"),
+    ('max_abs_ey_m = { max = 1, min = 2 }', "min 2 > max 1"),
 ])
 def test_budget_mistakes_exit_2_with_one_line(run_folder, tmp_path, capsys, limits, msg):
     b = _budget(tmp_path / "b.toml", f"[limits]\n{limits}\n")

@@ -43,7 +43,6 @@ import math
 import os
 import re
 import socket
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +51,7 @@ from xml.etree import ElementTree as ET
 from hil.errors import ConfigError
 from hil.logs.metrics import metric_names
 from hil.logs.units import format_value
+from hil.toml_table import Table, load_toml, shown
 
 __all__ = ["EXIT_PASS", "EXIT_FAIL", "EXIT_BAD_INPUT", "EXIT_NOT_JUDGED", "BASE_METRICS", "PER_ITEM", "Limit",
            "Budget", "MetricCheck", "BudgetResult", "load_budget", "parse_budget", "check_budget", "junit_xml",
@@ -109,58 +109,50 @@ _QUALIFIER = {
 _RANGE_KEYS = ("min", "max")
 
 
-def _number(v, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"{where} must be a finite number, got {shown(v)}")
-    return float(v)
-
-
-def _limit(value, where: str) -> Limit:
-    """A number (upper limit) or a ``{min, max}`` table (inclusive), checked."""
-    if isinstance(value, Mapping):
-        extra = [k for k in value if k not in _RANGE_KEYS]
-        if extra or not value:
-            close = [difflib.get_close_matches(str(k), _RANGE_KEYS, n=1) for k in extra]
-            hint = "".join(f"; {k!r} is not min or max" + (f" (did you mean {c[0]}?)" if c else "")
-                           for k, c in zip(extra, close))
-            raise ConfigError(f"{where}: a range is {{ min = .., max = .. }}, got {shown(dict(value))}{hint}")
-        lo = _number(value["min"], f"{where}.min") if "min" in value else None
-        hi = _number(value["max"], f"{where}.max") if "max" in value else None
-        if lo is not None and hi is not None and lo > hi:
-            raise ConfigError(f"{where} has min {lo:g} > max {hi:g}")
-        return Limit(lo, hi)
-    return Limit(max=_number(value, where))
+def _limit(parent: Table, key: str) -> Limit:
+    """``parent[key]``: a number (upper limit) or a ``{min, max}`` table (inclusive), checked."""
+    if not isinstance(parent.data.get(key), dict):
+        return Limit(max=parent.number(key))
+    rng = parent.table(key, inline=True)
+    lo, hi = rng.number("min", None), rng.number("max", None)
+    rng.done()
+    if lo is None and hi is None:
+        raise rng.fail("a range needs min, max or both, e.g. { min = 0.095, max = 0.106 }")
+    if lo is not None and hi is not None and lo > hi:
+        raise rng.fail(f"min {lo:g} > max {hi:g}")
+    return Limit(lo, hi)
 
 
 def _qualifier(base: str, item: str, where: str) -> str:
     kind = PER_ITEM.get(base)
     if kind is None:
         per = ", ".join(sorted(PER_ITEM))
-        raise ConfigError(f"{where}: {base} has no per-item values (only {per} do); a range is "
-                          f"{{ min = .., max = .. }}")
+        raise ConfigError(f"{where}: {base} has no per-item values (only {per} do)")
     pattern, what = _QUALIFIER[kind]
     if not pattern.match(item):
         raise ConfigError(f"{where}: {shown(item)} does not name an item of {base} ({what})")
     return f"{base}.{item}"
 
 
-def _limits(raw: Mapping, source: str) -> dict:
+def _limits(table: Table) -> dict:
     """``[limits]`` -> ``{metric: Limit}``: every name known, every value a limit (one-line errors)."""
     out: dict[str, Limit] = {}
-    for key, value in raw.items():
-        key = str(key)
-        where = f"{source}: [limits].{key}"
-        base, dot, item = key.partition(".")
-        check_metric_name(base, source)
+    for key in list(table.data):
+        base, dot, item = str(key).partition(".")
+        check_metric_name(base, table.where)
+        value = table.data[key]
         if dot:
-            out[_qualifier(base, item, where)] = _limit(value, where)
-        elif isinstance(value, Mapping) and value and not set(value) & set(_RANGE_KEYS) and base in PER_ITEM:
-            for sub, v in value.items():  # period_jitter_p99_s = { "TRACKING_STATE@plant" = 2e-4 }
-                out[_qualifier(base, str(sub), f"{where}.{sub}")] = _limit(v, f"{where}.{sub}")
+            out[_qualifier(base, item, table.key_name(key))] = _limit(table, key)
+        elif isinstance(value, dict) and value and not set(value) & set(_RANGE_KEYS) and base in PER_ITEM:
+            items = table.table(key, inline=True)  # period_jitter_p99_s = { "TRACKING_STATE@plant" = 2e-4 }
+            for sub in list(items.data):
+                out[_qualifier(base, str(sub), items.key_name(sub))] = _limit(items, sub)
+            items.done()
         elif base in ONLY_PER_ITEM:
-            raise ConfigError(f"{where}: {base} is per item only ({base}.<{PER_ITEM[base]}>)")
+            raise table.fail(f"{base} is per item only ({base}.<{PER_ITEM[base]}>)")
         else:
-            out[key] = _limit(value, where)
+            out[key] = _limit(table, key)
+    table.done()
     return out
 
 
@@ -175,7 +167,7 @@ def check_metric_name(name: str, where: str = "budget") -> str:
 
 
 def parse_budget(data: Mapping, *, source: str = "budget", default_name: str = "budget") -> Budget:
-    """Validate a parsed budget (a dict as from TOML).
+    """Validate a parsed budget (a dict as from TOML), with the project's one TOML validator.
 
     Raises
     ------
@@ -183,27 +175,17 @@ def parse_budget(data: Mapping, *, source: str = "budget", default_name: str = "
         Unknown keys, a missing or empty ``[limits]`` table, an empty or misspelt range, a
         non-number, min > max, an unknown metric or item (one line each).
     """
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{source}: a budget must be a table")
-    data = dict(data)
-    name = data.pop("name", default_name)
-    if not isinstance(name, str) or not name.strip():
-        raise ConfigError(f"{source}: name must be a non-empty string, got {shown(name)}")
-    description = data.pop("description", "")
-    if not isinstance(description, str):
-        raise ConfigError(f"{source}: description must be a string, got {shown(description)}")
-    noise = data.pop("max_host_noise_p99_s", None)
-    if noise is not None:
-        noise = _number(noise, f"{source}: max_host_noise_p99_s")
-        if noise <= 0:
-            raise ConfigError(f"{source}: max_host_noise_p99_s must be > 0 s, got {shown(noise)}")
-    limits_raw = data.pop("limits", None)
-    if data:
-        raise ConfigError(f"{source}: unknown key(s) {', '.join(shown(k) for k in sorted(data))} "
-                          "(metrics go in the [limits] table)")
-    if not isinstance(limits_raw, Mapping) or not limits_raw:
-        raise ConfigError(f"{source}: needs a [limits] table with at least one metric")
-    return Budget(name=name, limits=_limits(limits_raw, source), max_host_noise_p99_s=noise, source=source)
+    t = Table(dict(data) if isinstance(data, Mapping) else data, source)
+    name = t.string("name", default_name)
+    t.value("description", str, "")
+    noise = t.number("max_host_noise_p99_s", None, above=0.0)
+    if not t.has("limits"):
+        t.done()  # metrics outside [limits] are the likelier mistake: name them
+    limits = t.table("limits", required=True)
+    t.done()
+    if not limits.data:
+        raise limits.fail("needs at least one metric")
+    return Budget(name=name, limits=_limits(limits), max_host_noise_p99_s=noise, source=source)
 
 
 def load_budget(budget: str | os.PathLike | Mapping | Budget) -> Budget:
@@ -219,17 +201,7 @@ def load_budget(budget: str | os.PathLike | Mapping | Budget) -> Budget:
     if isinstance(budget, Mapping):
         return parse_budget(budget)
     p = Path(budget)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"budget file not found: {p}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"cannot read budget file {p}: {exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: malformed TOML: {exc}") from None
-    return parse_budget(data, source=str(p), default_name=p.stem)
+    return parse_budget(load_toml(p, "budget"), source=str(p), default_name=p.stem)
 
 
 @dataclass(frozen=True)
@@ -291,11 +263,7 @@ def _fmt(name: str, v: float) -> str:
     return format_value(name, v)
 
 
-def shown(value) -> str:
-    """``repr(value)`` safe for a one-line message: control characters escaped, long values cut."""
-    from hil.logs.damage import clean
 
-    return clean(repr(value), 60)
 
 
 def check_budget(metrics: Mapping[str, float], budget: Budget | Mapping | str | os.PathLike, *,
