@@ -46,93 +46,11 @@ from cantools.database.can import Database, Message
 
 from hil.errors import DbcError, HilError
 from hil.logs.frames import FrameTable
+from hil.logs.signalspec import SignalSpec, signal_kind, signal_spec
 from hil.logs.textcols import decimals_of
 
 __all__ = ["SignalSpec", "MessageDecoder", "MessageColumns", "DecodedLog", "Decoder", "column_names",
            "write_csv", "write_jsonl", "format_id", "signal_kind", "dbc_for", "decode_log"]
-
-_U64 = np.uint64
-
-
-@dataclass(frozen=True)
-class SignalSpec:
-    """One signal, compiled for vectorized decoding.
-
-    Attributes
-    ----------
-    name, unit : str
-    shift : int
-        Position of the signal's least significant bit in the payload word
-        (little-endian word for Intel signals, byte-swapped for Motorola).
-    length : int
-        Bits.
-    big_endian, is_signed, is_float : bool
-    scale, offset : int or float
-        cantools' conversion; ``integer`` when the result is an int.
-    """
-
-    name: str
-    unit: str
-    shift: int
-    length: int
-    big_endian: bool
-    is_signed: bool
-    is_float: bool
-    scale: float
-    offset: float
-    integer: bool
-
-    def raw(self, word: np.ndarray) -> np.ndarray:
-        """Raw (unscaled) values from payload words (``uint64``, already byte-swapped if Motorola)."""
-        mask = _U64((1 << self.length) - 1) if self.length < 64 else _U64(0xFFFFFFFFFFFFFFFF)
-        bits = (word >> _U64(self.shift)) & mask
-        if self.is_float:
-            if self.length == 32:
-                with np.errstate(invalid="ignore"):  # signalling NaN patterns are values too
-                    return bits.astype(np.uint32).view(np.float32).astype(np.float64)
-            return bits.view(np.float64)
-        if self.is_signed:  # two's complement: move the sign bit to bit 63, shift back arithmetically
-            up = np.int64(64 - self.length)
-            return (bits << up.astype(np.uint64)).view(np.int64) >> up
-        return bits if self.length == 64 else bits.astype(np.int64)
-
-    def scaled(self, raw: np.ndarray) -> np.ndarray:
-        """cantools' ``raw_to_scaled`` on arrays (identical float operations)."""
-        if self.scale == 1 and self.offset == 0:
-            return raw
-        if self.integer:
-            return raw * int(self.scale) + int(self.offset)
-        return raw.astype(np.float64) * self.scale + self.offset
-
-
-def signal_kind(sig) -> str:
-    """``"int"``, ``"uint"`` (unsigned 64-bit raw, no scaling) or ``"float"``: the type cantools decodes ``sig`` to."""
-    if sig.is_float or not isinstance(sig.conversion.raw_to_scaled(0, decode_choices=False), int):
-        return "float"
-    if sig.length >= 64 and not sig.is_signed and sig.conversion.scale >= 0:
-        return "uint"
-    return "int"
-
-
-def _signal_spec(sig) -> SignalSpec | None:
-    conv = sig.conversion
-    scale, offset = conv.scale, conv.offset
-    integer = (not sig.is_float) and isinstance(conv.raw_to_scaled(0, decode_choices=False), int)
-    n = sig.length
-    if sig.is_float and n not in (32, 64):
-        return None
-    if sig.byte_order == "little_endian":
-        shift, big = sig.start, False
-    else:
-        msb = 8 * (7 - sig.start // 8) + sig.start % 8
-        shift, big = msb - n + 1, True
-    if shift < 0 or shift + n > 64:
-        return None
-    if integer and n >= 53 and (scale != 1 or offset != 0):
-        return None  # int64 overflow risk; cantools per frame
-    return SignalSpec(sig.name, sig.unit or "", shift, n, big, bool(sig.is_signed), bool(sig.is_float),
-                      scale, offset, integer)
-
 
 class MessageDecoder:
     """One DBC message compiled for decoding whole columns.
@@ -165,7 +83,7 @@ class MessageDecoder:
         #: Decimal places of each signal's scale/offset grid (the text writers' fast path, :mod:`hil.logs.textcols`).
         self.decimals = {s.name: max(decimals_of(s.conversion.scale), decimals_of(s.conversion.offset))
                          for s in message.signals}
-        specs = [_signal_spec(s) for s in message.signals]
+        specs = [signal_spec(s) for s in message.signals]
         self.vectorized = (self.length <= 8 and not message.is_multiplexed() and all(s is not None for s in specs))
         self.specs = specs if self.vectorized else []
         self._any_big = any(s.big_endian for s in self.specs)

@@ -156,6 +156,14 @@ class _Writer:
             (self.w.close if self.to in ("candump", "asc") else self.w.stop)()
 
 
+def _check_segments(path, reader, segs) -> None:
+    if segs is not None and hasattr(reader, "segments"):
+        missing = segs - set(reader.segments)
+        if missing:
+            raise LogError(f"{path}: no segment {', '.join(sorted(missing))} in the log "
+                           f"(has {', '.join(reader.segments) or 'none'})")
+
+
 def export_log(path: str | os.PathLike, to: str, out: str | os.PathLike | None = None, *,
                segments: Iterable[str] | None = None, ids: Iterable[int] | None = None,
                segment_channels: Mapping[str, str] | None = None, format: str | None = None,
@@ -195,11 +203,7 @@ def export_log(path: str | os.PathLike, to: str, out: str | os.PathLike | None =
     per: Counter = Counter()
     channels = _Channels(segment_channels)
     with open_log(path, format=format, channel_map=channel_map) as reader:
-        if segs is not None and hasattr(reader, "segments"):
-            missing = segs - set(reader.segments)
-            if missing:
-                raise LogError(f"{path}: no segment {', '.join(sorted(missing))} in the log "
-                               f"(has {', '.join(reader.segments) or 'none'})")
+        _check_segments(path, reader, segs)
         writer = _Writer(to, tmp, channels)
         try:
             try:

@@ -136,7 +136,7 @@ def decode_log(path, out, *, dbc=None, jsonl: bool = False, to: str | None = Non
     DbcError
         No frame has an ID of the DBC (the wrong DBC?), or a bad ``messages`` name.
     """
-    from hil.logs.readers import no_frames_error, open_log
+    from hil.logs.readers import open_log
 
     to = "jsonl" if jsonl else (to or "csv")
     if to not in OUTPUTS:
@@ -145,53 +145,73 @@ def decode_log(path, out, *, dbc=None, jsonl: bool = False, to: str | None = Non
     with open_log(path, format=format, channel_map=channel_map) as reader:
         decoder = Decoder(dbc_for(reader, dbc))
         wanted = [decoder.by_name(m).name for m in messages] if messages else None
-        fixed = plan_columns([decoder.by_name(m) for m in dict.fromkeys(wanted)]) if wanted else None
-        tally = _Tally()
-        sink, spool = None, None
-        near = Path(out).parent if to == "parquet" else None
+        output = _Output(to, out, plan_columns([decoder.by_name(m) for m in dict.fromkeys(wanted)]) if wanted else None)
         try:
+            tally = _Tally()
             for chunk in reader.chunks(segments=segments, rows=rows):
                 decoded = decoder.decode_table(chunk, messages=wanted)
                 tally.add(decoded)
-                if not decoded.messages:
-                    continue
-                if to == "jsonl":
-                    sink = sink or JsonlSink(out)
-                    sink.write(chunk_of(decoded))
-                elif fixed is not None:
-                    sink = sink or _open_sink(to, out, fixed)
-                    sink.write(chunk_of(decoded))
-                else:
-                    spool = spool or _Spool(near)
-                    spool.add(chunk_of(decoded))
+                if decoded.messages:
+                    output.write(chunk_of(decoded))
+            _check_decoded(path, tally, reader.stats, bool(segments))
+            output.finish([d for d in decoder.decoders if d.name in tally.messages])
             stats = reader.stats
-            if tally.frames == 0:
-                raise no_frames_error(path, stats, filtered=bool(segments))
-            if not tally.messages:
-                d = tally.as_decoded()
-                ids = ", ".join(format_id(f, e) for (f, e), _ in tally.unknown.most_common(5))
-                why = "; ".join(d.skipped_lines()[:3])
-                raise DbcError(f"{path}: none of its {tally.frames} frames is a message of the DBC ({why})"
-                               + ("; is it the right DBC?" if ids else ""))
-            if spool is not None:
-                columns = plan_columns([d for d in decoder.decoders if d.name in tally.messages])
-                sink = _open_sink(to, out, columns)
-                spool.drain(sink)
             summary = DecodeSummary(frames=tally.frames, rows=sum(tally.messages.values()),
-                                    messages=dict(tally.messages), notes=stats.notes(path)
-                                    + tally.as_decoded().skipped_lines(),
+                                    messages=dict(tally.messages),
+                                    notes=stats.notes(path) + tally.as_decoded().skipped_lines(),
                                     damaged=dict(stats.damaged), undecoded=tally.undecoded())
-            if isinstance(sink, JsonlSink):
-                sink.metadata = summary.metadata(path) | {"problems": list(stats.problems)}
+            output.metadata(summary.metadata(path) | {"problems": list(stats.problems)})
         finally:
-            if sink is not None:
-                sink.close()
-            if spool is not None:
-                spool.close()
+            output.close()
     return summary
 
 
-def _open_sink(to: str, out, columns):
-    if to == "parquet":
-        return ParquetSink(out, columns)
-    return CsvSink(out, columns)
+def _check_decoded(path, tally: _Tally, stats, filtered: bool) -> None:
+    """A log without frames, or without one frame of the DBC, is an error (one line)."""
+    from hil.logs.readers import no_frames_error
+
+    if tally.frames == 0:
+        raise no_frames_error(path, stats, filtered=filtered)
+    if not tally.messages:
+        ids = ", ".join(format_id(f, e) for (f, e), _ in tally.unknown.most_common(5))
+        why = "; ".join(tally.as_decoded().skipped_lines()[:3])
+        raise DbcError(f"{path}: none of its {tally.frames} frames is a message of the DBC ({why})"
+                       + ("; is it the right DBC?" if ids else ""))
+
+
+class _Output:
+    """Where decoded chunks go: the sink at once (JSON lines, or known columns), else the spool first."""
+
+    def __init__(self, to: str, out, columns) -> None:
+        self.to, self.out, self.columns = to, out, columns
+        self.sink = None
+        self.spool = None
+
+    def _open(self, columns):
+        if self.to == "jsonl":
+            return JsonlSink(self.out)
+        return ParquetSink(self.out, columns) if self.to == "parquet" else CsvSink(self.out, columns)
+
+    def write(self, chunk) -> None:
+        if self.to == "jsonl" or self.columns is not None:
+            self.sink = self.sink or self._open(self.columns)
+            self.sink.write(chunk)
+        else:
+            self.spool = self.spool or _Spool(Path(self.out).parent if self.to == "parquet" else None)
+            self.spool.add(chunk)
+
+    def finish(self, present) -> None:
+        """Write the spooled chunks with the columns of the messages ``present`` (DBC order)."""
+        if self.spool is not None:
+            self.sink = self._open(plan_columns(present))
+            self.spool.drain(self.sink)
+
+    def metadata(self, meta: dict) -> None:
+        if isinstance(self.sink, JsonlSink):
+            self.sink.metadata = meta
+
+    def close(self) -> None:
+        if self.sink is not None:
+            self.sink.close()
+        if self.spool is not None:
+            self.spool.close()
