@@ -28,7 +28,7 @@ import can
 import numpy as np
 
 from hil.errors import ConfigError, LogError
-from hil.logs.damage import ReadStats, frame_damage
+from hil.logs.damage import ReadStats, frame_damage, table_damage
 from hil.logs.frames import FrameTable, FrameTableBuilder
 
 __all__ = ["CHUNK_ROWS", "DEFAULT_CHANNEL_SEGMENTS", "LogFrame", "LogReader", "ProgressGuard", "parse_channel_map",
@@ -202,6 +202,15 @@ class LogReader:
                 continue
             stats.frames += 1
             yield LogFrame(self.segment_of(msg.channel), msg)
+
+    def sane(self, table: FrameTable) -> FrameTable:
+        """The rows of ``table`` that pass the sanity checks (the others counted per reason), counted as read."""
+        good, counts = table_damage(table)
+        if counts:
+            self.stats.merge(counts)
+            table = table.take(good)
+        self.stats.frames += len(table)
+        return table
 
     def __iter__(self) -> Iterator[LogFrame]:
         return self.frames()

@@ -32,7 +32,7 @@ import can
 import numpy as np
 
 from hil.errors import LogError
-from hil.logs.damage import frame_damage, table_damage
+from hil.logs.damage import frame_damage
 from hil.logs.formats.base import CHUNK_ROWS, LogFrame, LogReader, as_set, select_rows
 from hil.logs.frames import FrameTable, time_ns_array
 
@@ -278,13 +278,7 @@ class CandumpLogReader(LogReader):
         """Every sane frame of the file, a block at a time (one code space), counting the damaged lines."""
         codes = _Codes(self.segment_of)
         for buf, first_line in self._blocks():
-            table = self._parse_block(buf, first_line, codes)
-            good, counts = table_damage(table)
-            if counts:
-                self.stats.merge(counts)
-                table = table.take(good)
-            self.stats.frames += len(table)
-            yield table
+            yield self.sane(self._parse_block(buf, first_line, codes))
 
     def _parse_block(self, buf: bytes, first_line: int, codes: _Codes) -> FrameTable:
         a = np.frombuffer(buf + b"\0" * 200, dtype=np.uint8)

@@ -14,7 +14,7 @@ import zlib
 from collections.abc import Iterator
 
 from hil.errors import LogError
-from hil.logs.damage import one_line, table_damage
+from hil.logs.damage import one_line
 from hil.logs.formats.base import CHUNK_ROWS, LogFrame, LogReader, as_set
 from hil.logs.frames import FrameTable
 
@@ -86,18 +86,10 @@ class McapLogReader(LogReader):
         self._check_segments(segs)
         try:
             for table in iter_tables(self.run, self.path, segments=segs, ids=ids, rows=rows):
-                yield self._sane(table)
+                yield self.sane(table)
         except _DAMAGE as exc:
             self.stats.problem(f"{self.path}: cannot read further ({type(exc).__name__}: {one_line(exc)}); "
                                "read up to there")
-
-    def _sane(self, table: FrameTable) -> FrameTable:
-        good, counts = table_damage(table)
-        if counts:
-            self.stats.merge(counts)
-            table = table.take(good)
-        self.stats.frames += len(table)
-        return table
 
     def table(self, *, segments=None, ids=None, parallel: bool | None = None,
               exact_timestamps: bool = True) -> FrameTable:
@@ -117,7 +109,7 @@ class McapLogReader(LogReader):
         except _DAMAGE as exc:
             raise LogError(f"{self.path}: cannot read the MCAP ({type(exc).__name__}: {one_line(exc)})") from None
         self.stats.problems = problems
-        return self._sane(table)
+        return self.sane(table)
 
     def close(self) -> None:
         self.run.close()
