@@ -295,3 +295,23 @@ def test_two_process_read_gives_the_same_table(tmp_path):
     assert one.channels == two.channels and one.segments == two.segments
     # Without the float timestamps, the log time stands in: the same instant to 0.25 us.
     assert np.max(np.abs(lean.timestamp_s - one.timestamp_s)) <= 2.0 ** -22
+
+
+def test_a_damaged_asc_line_that_starts_like_time_channel_is_counted(tmp_path):
+    # Issue 11: such a line was dropped without being counted (python-can skips what it cannot split).
+    head = ("date Tue Nov 14 22:13:19.000 2023\nbase hex  timestamps absolute\ninternal events logged\n"
+            "Begin Triggerblock Tue Nov 14 22:13:19.000 2023\n   0.000000 Start of measurement\n")
+    body = ["   0.001000 1  110             Rx   d 8 D8 00 00 00 00 00 00 00",
+            "   0.002000 1  110             Rx   d 8 D8 00 00",          # fewer bytes than its DLC
+            "   0.003000 1  11G             Rx   d 2 00 01",             # not a hex ID
+            "   0.004000 1  garbage that is no frame",                   # "time channel" and then nothing
+            "   0.005000 1  Statistic: D 0 R 0 XD 0 XR 0 E 0 O 0 B 0.00%",  # a known event: not damage
+            "   0.006000 2  111             Rx   d 1 42"]
+    p = tmp_path / "d.asc"
+    p.write_text(head + "\n".join(body) + "\nEnd TriggerBlock\n")
+    with open_log(p) as r:
+        frames = list(r)
+        stats = r.stats
+    assert [f.message.arbitration_id for f in frames] == [0x110, 0x111]
+    assert stats.damaged == {"payload shorter than its dlc": 1, "bad id": 1, "not a frame line": 1}
+    assert [n for n, _, _ in stats.skipped] == [7, 8, 9]
