@@ -22,9 +22,10 @@ its own, read with ``wait4``), on the same machine under the same load:
     The same decode as a function in a bare process: the pipeline's own peak
     RSS, without what ``hil``'s command-line parser imports for every command.
 
-Reported per variant: best and median frames/s over the rounds, peak RSS,
-and the ratio of each hil variant to the baseline *of the same round*
-(medians). Goals (issue 11): >= 300,000 frames/s, i.e. >= 3x the baseline
+Reported per variant: best and median frames/s over the rounds (wall time),
+frames per CPU second (user + system, which the other jobs on a shared host
+disturb less than the wall time), peak RSS, and the ratio of each hil
+variant to the baseline *of the same round* (medians, wall and CPU). Goals (issue 11): >= 300,000 frames/s, i.e. >= 3x the baseline
 measured in the same run, and <= 100 MB peak RSS.
 
 ``--mcap-minutes N`` instead times, on a synthetic N-minute 1 kHz run of the
@@ -101,8 +102,8 @@ def make_log(cache: Path, frames: int) -> Path:
     return path
 
 
-def timed(cmd: list[str]) -> tuple[float, float]:
-    """Wall time [s] and peak RSS [MB] of one child process (which must succeed)."""
+def timed(cmd: list[str]) -> tuple[float, float, float]:
+    """Wall time [s], CPU time (user + system) [s] and peak RSS [MB] of one child process (which must succeed)."""
     t = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(p.pid, 0)
@@ -111,7 +112,7 @@ def timed(cmd: list[str]) -> tuple[float, float]:
     p.stderr.close()
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{err}")
-    return dt, usage.ru_maxrss / 1024
+    return dt, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024
 
 
 def mcap_run(args) -> None:
@@ -130,8 +131,9 @@ def mcap_run(args) -> None:
     for name, cmd in (("decode MCAP to CSV", ["decode", str(path), "--out", str(args.cache / "mcap.csv")]),
                       ("report", ["report", str(path), "--out", str(args.cache / "report")])):
         for r in range(args.rounds):
-            dt, rss = timed([sys.executable, "-m", "hil.cli.main", *cmd])
-            print(f"{name}: {dt:.2f} s, RSS {rss:.0f} MB (round {r + 1}, load {os.getloadavg()[0]:.1f})", flush=True)
+            dt, cpu, rss = timed([sys.executable, "-m", "hil.cli.main", *cmd])
+            print(f"{name}: {dt:.2f} s (CPU {cpu:.2f} s), RSS {rss:.0f} MB (round {r + 1}, "
+                  f"load {os.getloadavg()[0]:.1f})", flush=True)
 
 
 def main() -> None:
@@ -161,20 +163,24 @@ def main() -> None:
     for r in range(args.rounds):
         loads.append(os.getloadavg()[0])
         for name, cmd in variants.items():
-            dt, rss = timed(cmd)
-            runs[name].append((dt, rss))
-            print(f"round {r + 1}: {name:14s} {dt:6.2f} s  {args.frames / dt:10,.0f} frames/s  RSS {rss:5.0f} MB"
-                  f"  (load {os.getloadavg()[0]:.1f})", flush=True)
+            dt, cpu, rss = timed(cmd)
+            runs[name].append((dt, rss, cpu))
+            print(f"round {r + 1}: {name:14s} {dt:6.2f} s  {args.frames / dt:10,.0f} frames/s  CPU {cpu:6.2f} s  "
+                  f"RSS {rss:5.0f} MB  (load {os.getloadavg()[0]:.1f})", flush=True)
     result = {"frames": args.frames, "log_bytes": log.stat().st_size, "rounds": args.rounds,
               "load_avg_1min": loads, "python": platform.python_version(), "cpus": os.cpu_count()}
     for name, rs in runs.items():
-        rates = [args.frames / dt for dt, _ in rs]
+        rates = [args.frames / dt for dt, _, _ in rs]
         result[name] = {"frames_per_s_best": max(rates), "frames_per_s_median": statistics.median(rates),
-                        "peak_rss_mb_max": max(rss for _, rss in rs), "wall_s": [dt for dt, _ in rs]}
+                        "frames_per_cpu_s_median": statistics.median(args.frames / c for _, _, c in rs),
+                        "peak_rss_mb_max": max(rss for _, rss, _ in rs), "wall_s": [dt for dt, _, _ in rs],
+                        "cpu_s": [c for _, _, c in rs]}
     for name in ("csv", "parquet", "csv (pipeline)"):
         ratios = [b[0] / h[0] for b, h in zip(runs["baseline"], runs[name])]
         result[name]["ratio_to_baseline_median"] = statistics.median(ratios)
         result[name]["ratio_to_baseline_per_round"] = ratios
+        result[name]["cpu_ratio_to_baseline_median"] = statistics.median(
+            b[2] / h[2] for b, h in zip(runs["baseline"], runs[name]))
     print(json.dumps(result, indent=2))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

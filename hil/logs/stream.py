@@ -28,7 +28,7 @@ from hil.logs.sinks import CsvSink, JsonlSink, ParquetSink, chunk_of, plan_colum
 __all__ = ["DECODE_ROWS", "OUTPUTS", "DecodeSummary", "decode_log"]
 
 #: Frames decoded per chunk (bounds the memory of the decoded columns).
-DECODE_ROWS = 8192
+DECODE_ROWS = 32768
 #: The same for Parquet: one row group per chunk, and a Parquet writer keeps every row group's
 #: metadata until it closes, so fewer, larger row groups hold less.
 PARQUET_ROWS = 32768

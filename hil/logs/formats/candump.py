@@ -308,14 +308,19 @@ class CandumpLogReader(LogReader):
     def chunks(self, *, segments: Iterable[str] | str | None = None, ids: Iterable[int] | None = None,
                rows: int = CHUNK_ROWS) -> Iterator[FrameTable]:
         segs, keep = as_set(segments), None if ids is None else set(ids)
-        sent = 0
-        for table in self.raw_chunks():
+        sent, held, n = 0, [], 0
+        for table in self.raw_chunks():  # blocks joined (or cut) into chunks of ``rows`` frames
             table = select_rows(table, segs, keep)
-            for a in range(0, len(table), rows):
+            held.append(table)
+            n += len(table)
+            while n >= rows:
+                whole = FrameTable.concat(held)
+                yield whole.take(np.arange(rows)) if n > rows else whole
                 sent += 1
-                yield table.take(np.arange(a, min(a + rows, len(table)))) if len(table) > rows else table
-        if not sent:
-            yield FrameTable.empty()
+                held = [whole.take(np.arange(rows, n))] if n > rows else []
+                n -= rows
+        if n or not sent:
+            yield FrameTable.concat(held)
 
     def frames(self) -> Iterator[LogFrame]:
         for table in self.raw_chunks():
