@@ -4,19 +4,28 @@ Modules
 -------
 readers
     :func:`open_log`: one reader per format behind one interface (MCAP of
-    the rig via :mod:`hil.mcaplog.reader`; candump ``-L`` ``.log``, Vector
-    ``.asc``, ``.blf``, PEAK ``.trc`` via python-can), garbage lines counted
-    and skipped, damaged files a one-line :class:`~hil.errors.LogError`.
+    the rig via :mod:`hil.mcaplog.reader`; candump ``-L`` ``.log`` read by
+    hil, Vector ``.asc``, ``.blf``, PEAK ``.trc`` via python-can), safe on any
+    file; damaged files a one-line :class:`~hil.errors.LogError`.
+formats
+    One module per format: its reader (and writer), the reader interface and
+    its progress guard.
+damage
+    What a reader skipped, per reason; the sanity checks; text made safe to print.
 frames
     :class:`FrameTable`: the frames of a log as numpy columns (the fast path
-    of every analysis).
+    of every analysis), also as a stream of chunks.
 mcap_columns
     The rig's MCAP raw frames parsed in bulk into those columns (two processes for big runs).
-decode
+decode, signalspec
     :class:`Decoder`: DBC decoding, vectorized per message (no per-frame
-    cantools call); CSV and JSON lines writers.
+    cantools call).
+stream, sinks, textcols
+    ``hil decode``: streaming decode to CSV, JSON lines, Parquet; text made column-wise.
 export
-    MCAP -> candump / ASC / BLF / TRC with python-can's writers.
+    Any log -> candump / ASC / BLF / TRC, streaming, with exact counts.
+units
+    A metric's value in the unit its name ends in.
 replay
     :class:`Replayer`: a log back on a bus on absolute deadlines.
 jitter

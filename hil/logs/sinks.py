@@ -236,7 +236,9 @@ class ParquetSink:
         fields += [pa.field(c, text) for c in BASE_COLUMNS[1:]]
         fields += [pa.field(c.header, kinds[c.kind], metadata={"unit": c.unit} if c.unit else None) for c in columns]
         self.schema = pa.schema(fields)
-        self.writer = pq.ParquetWriter(str(path), self.schema)
+        # dictionary pages for the text columns only: a signal's values rarely repeat enough to pay
+        # for the encoder's per-column hash table (smaller file, less memory)
+        self.writer = pq.ParquetWriter(str(path), self.schema, use_dictionary=list(BASE_COLUMNS[1:]))
         self.rows = 0
 
     def write(self, chunk: Chunk) -> None:

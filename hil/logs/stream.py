@@ -29,9 +29,9 @@ __all__ = ["DECODE_ROWS", "OUTPUTS", "DecodeSummary", "decode_log"]
 
 #: Frames decoded per chunk (bounds the memory of the decoded columns).
 DECODE_ROWS = 32768
-#: The same for Parquet: one row group per chunk, and a Parquet writer keeps every row group's
-#: metadata until it closes, so fewer, larger row groups hold less.
-PARQUET_ROWS = 32768
+#: The same for Parquet (one row group per chunk): its chunk is a table of every column, so a
+#: smaller one; the writer keeps each row group's metadata until it closes, so not too small.
+PARQUET_ROWS = 16384
 #: Output formats of :func:`decode_log`.
 OUTPUTS = ("csv", "jsonl", "parquet")
 
