@@ -128,11 +128,13 @@ def _run_here(cmd: str, cwd: Path) -> tuple[int, str]:
                            timeout=1800)
         return r.returncode, r.stdout + r.stderr
     if "|" in cmd:
-        r = subprocess.run(cmd.replace("hil ", f"{sys.executable} -m hil.cli.main ", 1), shell=True, cwd=cwd,
-                           capture_output=True, text=True, timeout=600)
-        assert r.stderr == "", r.stderr  # the reader of the pipe went away: no error, no traceback
+        r = subprocess.run(cmd.replace("hil ", f"{sys.executable} -m hil.cli.main ", 1) + "; exit ${PIPESTATUS[0]}",
+                           shell=True, executable="/bin/bash", cwd=cwd, capture_output=True, text=True, timeout=600)
         assert r.stdout.count("\n") == 3
-        return r.returncode, r.stdout
+        # head either drained the output (hil ends normally, its summary on stderr) or went away
+        # first (hil stops quietly, exit 141): never an error
+        assert "error" not in r.stderr and "Traceback" not in r.stderr, r.stderr
+        return (0 if r.returncode == 141 and r.stderr == "" else r.returncode), r.stdout
     args = shlex.split(cmd)[1:]
     server = None
     if "127.0.0.1:5000" in cmd:

@@ -104,11 +104,15 @@ def test_a_blf_container_that_does_not_decompress_ends_the_read_with_a_note(tmp_
 
 
 def test_decode_into_a_closed_pipe_exits_quietly(tmp_path):
+    # The reader takes 1,000 bytes and goes away (as `head` does when it does not drain its input):
+    # hil decode stops as coreutils' tools do, exit 141 (128 + SIGPIPE), nothing on stderr.
     p = tmp_path / "many.log"
     p.write_text("".join(f"(1700000000.{i:06d}) vcan1 110#{_tracking(i % 60000).hex()}\n" for i in range(60_000)))
-    res = subprocess.run(f"{sys.executable} -m hil.cli.main decode {p} | head -3", shell=True, capture_output=True,
-                         text=True, timeout=300)
-    assert res.stdout.count("\n") == 3 and res.stderr == ""
+    reader = f"{sys.executable} -c 'import os, sys; sys.stdin.buffer.read(1000); os._exit(0)'"
+    res = subprocess.run(f"{sys.executable} -m hil.cli.main decode {p} 2>{tmp_path / 'err'} | {reader}; "
+                         "echo ${PIPESTATUS[0]}", shell=True, executable="/bin/bash", capture_output=True, text=True,
+                         timeout=300)
+    assert res.stdout.strip() == "141" and (tmp_path / "err").read_text() == ""
 
 
 def test_a_bad_dbc_error_is_one_short_escaped_line(tmp_path, capsys):
