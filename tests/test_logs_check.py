@@ -167,6 +167,17 @@ def test_budget_mistakes_exit_2_with_one_line(run_folder, tmp_path, capsys, limi
     assert len(err) == 1 and msg in err[0] and "MISSING" not in err[0]
 
 
+def test_per_item_metrics_are_those_run_metrics_describes():
+    # One definition: which metrics have items (and of what kind) comes from RunMetrics' fields.
+    from hil.logs.budget import PER_ITEM
+
+    assert PER_ITEM["frames_lost"] == "direction" and PER_ITEM["deadline_misses"] == "node"
+    assert PER_ITEM["period_jitter_p99_s"] == "message@segment" and "period_jitter_p99_9_s" not in PER_ITEM
+    assert PER_ITEM["frames_rejected"] == "node[.reason]" and PER_ITEM["frames"] == "segment"
+    b = parse_budget({"limits": {"frames_rejected.ecu.bad_crc": 0, "frames_dropped_by_logger.plant": 0}})
+    assert set(b.limits) == {"frames_rejected.ecu.bad_crc", "frames_dropped_by_logger.plant"}
+
+
 def test_per_item_limits_in_every_form_parse_alike():
     a = parse_budget({"limits": {"frames_lost": {"fwd": 0, "back": {"max": 1}}, "deadline_misses.ecu": 0,
                                  "period_jitter_p99_s": {"TRACKING_STATE@plant": {"min": 0, "max": 1e-4}}}})

@@ -49,7 +49,7 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from hil.errors import ConfigError
-from hil.logs.metrics import metric_names
+from hil.logs.metrics import ITEM_ONLY, metric_names
 from hil.logs.units import format_value
 from hil.toml_table import Table, load_toml, shown
 
@@ -89,20 +89,51 @@ class Budget:
     source: str = ""
 
 
-#: Metrics with per-item values, and what names an item (``frames_lost.fwd``, ``deadline_misses.ecu``).
-PER_ITEM = {
-    **{f"period_jitter_{p}_s": "message@segment" for p in ("p50", "p99", "max")},
-    "late_frames": "message@segment",
-    **{f"wake_latency_{p}_s": "node" for p in ("p50", "p99", "max")},
-    "deadline_misses": "node",
-    "frames_lost": "direction",
-    "frames": "segment",
-}
+def _per_item() -> dict[str, str]:
+    """Base metric -> what names its items, read from :class:`~hil.logs.metrics.RunMetrics`' own field
+    descriptions (``"`.<node>` (p50, p99, max)"`` on a family's first field covers those of the family)."""
+    from dataclasses import fields
+
+    from hil.logs.metrics import ITEM_ONLY, RunMetrics
+
+    def kind(text: str) -> str | None:
+        if "@" in text:
+            return "message@segment"
+        if "<node>.<reason>" in text:
+            return "node[.reason]"
+        if "<node>" in text:
+            return "node"
+        if "`.fwd`" in text:
+            return "direction"
+        if "<segment>" in text:
+            return "segment"
+        return None
+
+    out: dict[str, str] = {}
+    scalar = [f for f in fields(RunMetrics) if f.name != "items"]
+    for f in scalar:
+        k = kind(f.metadata.get("items", ""))
+        if k is None:
+            continue
+        fam, only = f.metadata.get("family", ""), re.search(r"\(([a-z0-9_, ]+)[;)]", f.metadata["items"])
+        members = [g.name for g in scalar if fam and g.metadata.get("family") == fam] or [f.name]
+        if only:
+            pcts = [p.strip() for p in only.group(1).split(",")]
+            members = [m for m in members if any(m.endswith(f"_{p}_s") for p in pcts)] or [f.name]
+        out.update({m: k for m in members})
+    out.update({name: kind(spec[-1]) for name, spec in ITEM_ONLY.items() if kind(spec[-1])})
+    return out
+
+
+#: Metrics with per-item values, and what names an item (``frames_lost.fwd``, ``deadline_misses.ecu``):
+#: as :class:`~hil.logs.metrics.RunMetrics` describes its fields.
+PER_ITEM = _per_item()
 #: Metrics that exist only per item.
-ONLY_PER_ITEM = frozenset({"frames"})
+ONLY_PER_ITEM = frozenset(ITEM_ONLY)
 _QUALIFIER = {
     "message@segment": (re.compile(r"^[A-Za-z_][A-Za-z0-9_]*@[^\s@.]+$"), "MESSAGE@segment, e.g. TRACKING_STATE@plant"),
     "node": (re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$"), "a node name, e.g. ecu"),
+    "node[.reason]": (re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*(\.[A-Za-z0-9_-]+)?$"), "a node, or node.reason"),
     "direction": (re.compile(r"^(fwd|back)$"), "fwd or back"),
     "segment": (re.compile(r"^[^\s@.]+$"), "a segment name, e.g. plant"),
 }

@@ -1,4 +1,7 @@
-"""A metric's value for humans, by the unit its name ends in: the one formatter of ``hil check``, JUnit and the report.
+"""A metric's value for humans, in its unit: the one formatter of ``hil check``, JUnit and the report.
+
+The unit is the one :class:`hil.logs.metrics.RunMetrics` gives the metric (its
+one definition); a name it does not have is read by the suffix it ends in:
 
 ==============  =====================  =============================
 name ends in    unit                   shown as
@@ -14,22 +17,37 @@ name ends in    unit                   shown as
 
 The longest suffix is tested first (``max_steer_rate_rad_s`` is a rate in
 rad/s, not a time). A qualified name (``period_jitter_p99_s.TRACKING_STATE@plant``)
-is formatted by its base.
+is formatted by its base; counts (frames, cycles, events) as integers.
 """
 
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 __all__ = ["SUFFIXES", "unit_of", "format_value"]
+
+_SI = frozenset(("s", "m", "rad", "rad/s", "m/s", "Hz"))
 
 #: (suffix, unit), longest first: the order the suffixes are tried in.
 SUFFIXES = (("_rad_s", "rad/s"), ("_m_s", "m/s"), ("_hz", "Hz"), ("_rad", "rad"), ("_s", "s"), ("_m", "m"))
 
 
+@lru_cache(maxsize=1)
+def _metric_units() -> dict[str, str]:
+    from dataclasses import fields
+
+    from hil.logs.metrics import RunMetrics
+
+    return {f.name: f.metadata.get("unit", "") for f in fields(RunMetrics) if f.name != "items"}
+
+
 def unit_of(name: str) -> str:
-    """The SI unit a metric name ends in (``""`` for counts)."""
+    """The SI unit of a metric (``""`` for counts): RunMetrics', else by the name's suffix."""
     base = name.split(".", 1)[0]
+    known = _metric_units().get(base)
+    if known is not None:
+        return known if known in _SI else ""
     for suffix, unit in sorted(SUFFIXES, key=lambda su: -len(su[0])):
         if base.endswith(suffix):
             return unit
