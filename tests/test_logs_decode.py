@@ -21,7 +21,9 @@ from hypothesis import strategies as st
 
 from hil.can.codec import E2EEncoder, load_dbc
 from hil.cli.main import main
-from hil.logs.decode import Decoder, MessageDecoder, column_names, decode_log, write_csv, write_jsonl
+from hil.logs.decode import Decoder, MessageDecoder, column_names
+from hil.logs.sinks import write_csv, write_jsonl
+from hil.logs.stream import decode_log
 from hil.logs.export import export_log
 from hil.logs.frames import FrameTableBuilder
 from hil.logs.readers import open_log

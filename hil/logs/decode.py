@@ -29,8 +29,9 @@ unsigned 64-bit raw value) in every frame, multiplexed or not
 multiplexer value) is marked absent (:attr:`MessageColumns.present`), never
 a number.
 
-The writers (CSV, Parquet, JSON lines) and the streaming decode of whole
-files are :mod:`hil.logs.sinks` and :mod:`hil.logs.stream`.
+The writers (CSV, Parquet, JSON lines: ``write_csv``, ``write_jsonl``) are
+:mod:`hil.logs.sinks`, the streaming decode of whole files (``decode_log``)
+:mod:`hil.logs.stream`; both import this module, not the other way round.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from hil.logs.signalspec import SignalSpec, signal_kind, signal_spec
 from hil.logs.textcols import decimals_of
 
 __all__ = ["SignalSpec", "MessageDecoder", "MessageColumns", "DecodedLog", "Decoder", "column_names",
-           "write_csv", "write_jsonl", "format_id", "signal_kind", "dbc_for", "decode_log"]
+           "format_id", "signal_kind", "dbc_for"]
 
 class MessageDecoder:
     """One DBC message compiled for decoding whole columns.
@@ -373,16 +374,3 @@ def dbc_for(reader, dbc=None) -> Database:
         return load_dbc()
     except HilError as exc:
         raise type(exc)(clean(str(exc).replace("\n", " "), 300)) from None
-
-
-def __getattr__(name: str):
-    # The writers and the command's streaming work live in their own modules (they import this one).
-    if name in ("write_csv", "write_jsonl"):
-        from hil.logs import sinks
-
-        return getattr(sinks, name)
-    if name in ("decode_log", "DecodeSummary"):
-        from hil.logs import stream
-
-        return getattr(stream, name)
-    raise AttributeError(f"module 'hil.logs.decode' has no attribute {name!r}")
