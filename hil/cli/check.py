@@ -54,3 +54,8 @@ def run(args: argparse.Namespace) -> int:
     if args.junit is not None:
         write_junit(args.junit, junit_xml(result))
     return result.exit_code
+
+
+def _write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text, encoding="utf-8")
