@@ -10,6 +10,7 @@ import csv
 import io
 import json
 import math
+import re
 
 import can
 import cantools
@@ -20,7 +21,9 @@ from hypothesis import strategies as st
 
 from hil.can.codec import E2EEncoder, load_dbc
 from hil.cli.main import main
-from hil.logs.decode import Decoder, MessageDecoder, column_names, decode_log, write_csv, write_jsonl
+from hil.logs.decode import Decoder, MessageDecoder, column_names
+from hil.logs.sinks import write_csv, write_jsonl
+from hil.logs.stream import decode_log
 from hil.logs.export import export_log
 from hil.logs.frames import FrameTableBuilder
 from hil.logs.readers import open_log
@@ -227,7 +230,7 @@ def test_jsonl_lines_are_json_with_units_and_exact_values(rig_mcap):
     lines = out.getvalue().splitlines()
     assert n == len(lines) == d.decoded_frames
     first = json.loads(lines[0])
-    assert set(first) == {"timestamp_s", "segment", "channel", "id", "message", "signals", "units"}
+    assert set(first) == {"timestamp_s", "segment", "channel", "id", "is_extended_id", "message", "signals", "units"}
     ts = d.messages["TRACKING_STATE"]
     k = int(np.flatnonzero(np.sort(np.concatenate([c.rows for c in d.messages.values()])) == ts.rows[5])[0])
     rec = json.loads(lines[k])
@@ -255,7 +258,7 @@ def test_cli_decode_reports_unknown_ids_on_stderr_and_exits_0(tmp_path, capsys):
                  "garbage line\n")
     assert main(["decode", str(p), "--out", str(tmp_path / "o.csv")]) == 0
     err = capsys.readouterr().err
-    assert "unknown id 0x555: 2 frames" in err and "skipped 1 unreadable line" in err
+    assert "unknown id 0x555: 2 frames" in err and "skipped 1 damaged record(s) (not a frame line 1)" in err
     assert (tmp_path / "o.csv").read_text().count("\n") == 2
 
 
@@ -282,7 +285,7 @@ def test_cli_decode_empty_and_garbage_only_logs_fail_clearly(tmp_path, capsys):
     q.write_text("nothing\nto\nsee\n")
     assert main(["decode", str(q)]) == 2
     err = capsys.readouterr().err
-    assert "skipped 3 unreadable line" in err and "no CAN frames" in err
+    assert "skipped 3 damaged record(s): not a frame line 3" in err and "no CAN frames" in err
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -294,3 +297,94 @@ def test_fuzz_cli_decode_on_random_bytes_never_tracebacks(tmp_path, capsys, data
         rc = main(["decode", str(p), "--out", str(tmp_path / "o.csv")])
         err = capsys.readouterr().err
         assert rc in (0, 2) and "Traceback" not in err
+
+
+# ------------------------------------------------------------------ typed, streamed, every output alike
+
+def _mux_log(tmp_path):
+    """A candump log of the MIXED DBC: multiplexed MUX frames of both multiplexer values, EXT, FLT."""
+    rows = []
+    for i in range(40):
+        sel = i % 2
+        payload = MIXED.get_message_by_name("MUX").encode({"sel": sel, "a" if sel == 0 else "b": (i * 37) % 300})
+        rows.append(f"(1700000000.{i * 1000:06d}) vcan0 06A#{payload.hex()}")
+        rows.append(f"(1700000000.{i * 1000 + 500:06d}) vcan1 80000064#{bytes([i, 2, 3, 4, 5, 6, 7, 8]).hex()}")
+    p = tmp_path / "mux.log"
+    p.write_text("\n".join(rows) + "\n")
+    dbc = tmp_path / "mixed.dbc"
+    dbc.write_text(MIXED_DBC)
+    return p, dbc
+
+
+def test_jsonl_multiplexed_integers_stay_integers_absent_signals_absent_extended_flagged(tmp_path):
+    p, dbc = _mux_log(tmp_path)
+    out = io.StringIO()
+    decode_log(p, out, jsonl=True, dbc=dbc)
+    lines = [json.loads(x) for x in out.getvalue().splitlines()]
+    meta = lines.pop()
+    assert meta["metadata"]["decoded"] == 80 and meta["metadata"]["damaged"] == {}
+    mux = [x for x in lines if x["message"] == "MUX"]
+    for i, rec in enumerate(mux):
+        sel = i % 2
+        assert set(rec["signals"]) == ({"sel", "a"} if sel == 0 else {"sel", "b"})  # no null for the absent one
+        ref = MIXED.get_message_by_name("MUX").decode(bytes.fromhex(
+            p.read_text().splitlines()[2 * i].split("#")[1]), decode_choices=False)
+        assert rec["signals"] == ref and all(type(rec["signals"][k]) is type(ref[k]) for k in ref)
+        assert rec["is_extended_id"] is False
+    ext = [x for x in lines if x["message"] == "EXT"]
+    assert ext and all(x["is_extended_id"] is True and x["id"] == 100 for x in ext)
+
+
+def test_csv_multiplexed_absent_cells_are_empty(tmp_path):
+    p, dbc = _mux_log(tmp_path)
+    out = io.StringIO()
+    decode_log(p, out, dbc=dbc)
+    rows = [r for r in csv.DictReader(io.StringIO(out.getvalue())) if r["message"] == "MUX"]
+    assert all((r["a"] == "") != (r["b"] == "") for r in rows)
+    assert all(r["a"] == "" or re.fullmatch(r"\d+", r["a"]) for r in rows)  # integers, not 12.0
+
+
+def test_streamed_decode_equals_one_shot_in_every_output(tmp_path, rig_mcap):
+    # Claim: chunking (a few hundred rows), spooling (columns found at the end) and a fixed
+    # --message plan change nothing: the CSV equals write_csv of the whole table byte for byte.
+    t, d = _decoded(rig_mcap)
+    whole = io.StringIO()
+    write_csv(d, whole)
+    for rows in (97, 1000, 10 ** 6):
+        out = io.BytesIO()
+        decode_log(rig_mcap, out, rows=rows)
+        assert out.getvalue().decode() == whole.getvalue(), rows
+    names = [m for m in sorted(d.messages, key=lambda m: DB.get_message_by_name(m).frame_id)]
+    fixed = io.BytesIO()
+    decode_log(rig_mcap, fixed, messages=names, rows=250)
+    assert fixed.getvalue().decode() == whole.getvalue()
+    jl = io.StringIO()
+    decode_log(rig_mcap, jl, jsonl=True, rows=333)
+    one = io.StringIO()
+    write_jsonl(d, one)
+    assert jl.getvalue().splitlines()[:-1] == one.getvalue().splitlines()
+
+
+def test_parquet_holds_the_csv_values_with_types_and_units(tmp_path, rig_mcap):
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "s.parquet"
+    assert main(["decode", str(rig_mcap), "--to", "parquet", "--out", str(out)]) == 0
+    t = pq.read_table(out)
+    csv_out = io.StringIO()
+    decode_log(rig_mcap, csv_out)
+    rows = list(csv.DictReader(io.StringIO(csv_out.getvalue())))
+    assert t.num_rows == len(rows)
+    assert t.schema.field("E_Y [m]").metadata == {b"unit": b"m"}
+    assert str(t.schema.field("TRACKING_STATE.STEP").type) == "int64"
+    ey = t.column("E_Y [m]").to_pylist()
+    ts = t.column("timestamp_s").to_pylist()
+    msg = t.column("message").to_pylist()
+    for i in range(0, len(rows), 37):
+        assert repr(ts[i]) == rows[i]["timestamp_s"] and msg[i] == rows[i]["message"]
+        assert (ey[i] is None and rows[i]["E_Y [m]"] == "") or repr(ey[i]) == rows[i]["E_Y [m]"]
+
+
+def test_cli_parquet_needs_an_output_file(tmp_path, rig_mcap, capsys):
+    assert main(["decode", str(rig_mcap), "--to", "parquet"]) == 2
+    assert "needs --out" in capsys.readouterr().err
