@@ -230,6 +230,11 @@ class DiscreteModel:
         m.setflags(write=False)
         object.__setattr__(self, "_step_matrix", m)
 
+    @property
+    def step_matrix(self) -> np.ndarray:
+        """``[A_d^T; b_u_d; b_rho_d]`` (6 x 4, read-only): :meth:`step` is ``[x, delta_f, rho] @ step_matrix``."""
+        return self._step_matrix
+
     def step(self, x: np.ndarray, delta_f: np.ndarray | float, rho: np.ndarray | float) -> np.ndarray:
         """One step of the plant: returns ``x[k+1]`` for a state ``(4,)`` or a batch ``(B, 4)``."""
         z = np.empty(np.shape(x)[:-1] + (6,))
@@ -372,6 +377,15 @@ class DiscretePlant:
         self._full = np.vstack([phi[:n, :n].T, phi[:n, n:].T])  # z = [x, u, rho, w] -> x[k+1]
         self._full.setflags(write=False)
         self._lag_only = self._full[: n + 2]
+
+    def step_matrix(self, disturbed: bool = False) -> np.ndarray:
+        """The matrix :meth:`step` multiplies (read-only): ``x[k+1] = [x, delta_f, rho(, w)] @ M``.
+
+        ``disturbed``: with the three disturbance rows (``w`` given to :meth:`step`).
+        """
+        if self.n_states == 4 and not disturbed:
+            return self.base.step_matrix
+        return self._full if disturbed else self._lag_only
 
     def step(self, x: np.ndarray, delta_f: np.ndarray | float, rho: np.ndarray | float,
              w: np.ndarray | None = None) -> np.ndarray:

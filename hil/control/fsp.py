@@ -60,6 +60,7 @@ from hil.control.lti import History, NormalizedLag
 from hil.control.pid import PidController
 from hil.control.robust_filter import (
     DeintegratedModel,
+    PredictorCoefficients,
     RobustFilterSpec,
     predictor_polynomials,
     robust_time_constant_s,
@@ -71,7 +72,7 @@ from hil.model import DiscreteModel
 __all__ = ["FilteredSmithPredictor"]
 
 
-class FilteredSmithPredictor(LateralController):
+class FilteredSmithPredictor(PredictorCoefficients, LateralController):
     """Filtered Smith predictor (F1)-(F2) around the PID.
 
     Parameters

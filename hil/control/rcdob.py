@@ -80,6 +80,7 @@ from hil.control.pid import PidController
 from hil.control.q_filter import QFilter
 from hil.control.robust_filter import (
     DeintegratedModel,
+    PredictorCoefficients,
     RobustFilterSpec,
     predictor_polynomials,
     robust_time_constant_s,
@@ -91,7 +92,7 @@ from hil.model import DiscreteModel
 __all__ = ["RobustModifiedCdob"]
 
 
-class RobustModifiedCdob(LateralController):
+class RobustModifiedCdob(PredictorCoefficients, LateralController):
     """Modified CDOB with the low-frequency correction (C1), batch-aware.
 
     Parameters

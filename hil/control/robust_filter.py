@@ -86,6 +86,8 @@ __all__ = [
     "RobustFilterSpec",
     "deintegrated_model",
     "DeintegratedModel",
+    "DeintegratedCoefficients",
+    "PredictorCoefficients",
     "matching_numerator",
     "predictor_polynomials",
     "PredictorDesign",
@@ -174,6 +176,16 @@ def deintegrated_model(model: DiscreteModel, column: str = "u") -> tuple[np.ndar
     return num, den
 
 
+class DeintegratedCoefficients(NamedTuple):
+    """What :class:`DeintegratedModel` multiplies: ``g = z . c_g + e_1 u[k-2] + e_0 u[k-1]``, ``z' = z @ a2_t + u[k-2] b_z``."""
+
+    a2_t: np.ndarray  # A2d^T (2 x 2)
+    b_z: np.ndarray
+    c_g: np.ndarray
+    e_1: float
+    e_0: float
+
+
 class DeintegratedModel:
     """``g = (1 - w)^2 G_n(w) u``: the second difference of the nominal ``e_y``, from stable states only.
 
@@ -215,12 +227,36 @@ class DeintegratedModel:
         self._u2 = np.zeros(self.batch_shape)  # u[k-2]
         self._u1 = np.zeros(self.batch_shape)  # u[k-1]
 
+    @property
+    def coefficients(self) -> DeintegratedCoefficients:
+        """The coefficients :meth:`output` and :meth:`push` use (copies)."""
+        return DeintegratedCoefficients(self._a2.copy(), self._bz.copy(), self._cg.copy(), self._e1, self._e0)
+
     def output(self) -> np.ndarray:
         return self._z @ self._cg + self._e1 * self._u2 + self._e0 * self._u1
 
     def push(self, u: np.ndarray | float) -> None:
         self._z = self._z @ self._a2 + self._u2[..., None] * self._bz
         self._u2, self._u1 = self._u1, np.asarray(u, dtype=float)
+
+
+class PredictorCoefficients:
+    """Read-only views of the delay-dependent coefficients a predictor (``fsp_pid``, ``rcdob_pid``) applies.
+
+    For another implementation of the same step (the compiled simulator kernel,
+    :mod:`hil.sim.kernel_pack`): the weights ``T`` of ``F`` on the normalized lags and the
+    FIR numerator ``p_bar`` of each run's current delay, as :meth:`set_delay_steps` set them.
+    """
+
+    @property
+    def weights(self) -> np.ndarray:
+        """``T_0, T_1, T_2`` (:func:`lag_weights`) of each run's delay, shape ``batch_shape + (3,)``."""
+        return np.stack((self._w0, self._w1, self._w2), axis=-1)
+
+    @property
+    def p_bar(self) -> np.ndarray:
+        """``p_bar = P~ / (1 - alpha)^m`` of each run's delay, ``batch_shape + (taps,)``, zero-padded (a copy)."""
+        return self._p.copy()
 
 
 def _fractions(coeffs) -> list[Fraction]:
