@@ -80,6 +80,21 @@ class PidController(LateralController):
         self._ki_dt = self.ki * self.dt_s
         self._kd_gain = self.kd * self._d_gain
 
+    @property
+    def ki_dt(self) -> np.ndarray:
+        """``k_i dt``: the backward-Euler integral's gain per step (rad/m)."""
+        return self._ki_dt
+
+    @property
+    def kd_gain(self) -> np.ndarray:
+        """``k_d / (tau + dt)``: the filtered derivative's gain on the error's increment (rad/m)."""
+        return self._kd_gain
+
+    @property
+    def d_pole(self) -> float:
+        """``tau / (tau + dt)``: the derivative filter's discrete pole."""
+        return self._d_pole
+
     def frequency_response(self, omega_rad_s: np.ndarray) -> np.ndarray:
         """Frequency response ``u / e`` of the linear part (no limits), one gain set.
 
