@@ -58,8 +58,11 @@ def test_a_vanishing_lag_approaches_the_plant_without_one():
 
 def test_a_plant_equal_to_the_nominal_model_changes_nothing():
     base = simulate([RunSpec(SLC, "cdob_pid", 0.1)], settle_s=0.5, engine="objects")
-    same = simulate([RunSpec(SLC, "cdob_pid", 0.1, plant=PlantSpec(params=TABLE1, speed_mps=10.0))], settle_s=0.5)
-    np.testing.assert_array_equal(base.e_y_m, same.e_y_m)
+    for engine in ("objects", "kernel"):  # bit for bit on either engine (the kernel: tests/test_kernel.py)
+        ref = base if engine == "objects" else simulate([RunSpec(SLC, "cdob_pid", 0.1)], settle_s=0.5, engine=engine)
+        same = simulate([RunSpec(SLC, "cdob_pid", 0.1, plant=PlantSpec(params=TABLE1, speed_mps=10.0))],
+                        settle_s=0.5, engine=engine)
+        np.testing.assert_array_equal(ref.e_y_m, same.e_y_m)
 
 
 def test_the_run_lasts_the_path_at_the_plants_speed():

@@ -126,14 +126,15 @@ class SimResult:
     ``e_y_m``, ``steer_rad`` (command as sent by the controller) and ``states``
     (``[beta, r, dpsi, e_y]``) have one row per run; row ``i`` is valid for
     its first ``n_steps[i]`` columns (shorter paths are padded with a straight run-out).
+    What was not recorded (``simulate(record=...)``) is ``None``.
     """
 
     runs: list[RunSpec]
     dt_s: float
     t_s: np.ndarray
-    e_y_m: np.ndarray
-    steer_rad: np.ndarray
-    states: np.ndarray
+    e_y_m: np.ndarray | None
+    steer_rad: np.ndarray | None
+    states: np.ndarray | None
     n_steps: np.ndarray
     metrics: list[RunMetrics] = field(default_factory=list)
     engine: str = "objects"  # what stepped the loop: "objects" or "kernel" (hil.sim.kernel)
@@ -177,6 +178,24 @@ def _groups(sruns: list[RunSpec], keys: list[tuple], config: ControllerConfig, k
         groups.append(_Group(slice(start, stop), ctrl, estimate))
         start = stop
     return groups
+
+
+def batch_controllers(runs: Sequence[RunSpec], config: ControllerConfig) -> tuple[list[int], list[_Group]]:
+    """How :func:`simulate` batches the controllers: the row order and one batched controller per group.
+
+    ``order[j]`` is the run in row ``j``; rows are sorted by (controller, speed, estimator,
+    curvature delay) and each group's controller is built for its rows' known delays (a
+    predictor's filter time constant is the batch's, from its largest delay). The compiled
+    kernel reads its coefficients from these very objects.
+    """
+    dt = config.dt_s
+    # The robust CDOB's curvature delay: the run's nominal plant->ECU delay (a delay model's
+    # first step is not it: a stream has no frame yet at step 0).
+    keys = [_controller_key(r, round(r.delay_back_s / dt)) for r in runs]
+    order = sorted(range(len(runs)), key=lambda i: keys[i])
+    sruns = [runs[i] for i in order]
+    known = np.array([_known_delay_steps(r, dt) for r in sruns], dtype=np.int64)
+    return order, _groups(sruns, [keys[i] for i in order], config, known)
 
 
 def _plants(sruns: list[RunSpec], config: ControllerConfig) -> list[_Plant]:
@@ -233,6 +252,7 @@ def simulate(
     progress: ProgressFn | None = None,
     engine: str = "auto",
     controller_start_step: int = 0,
+    record: str = "states",
 ) -> SimResult:
     """Simulate all ``runs`` at once on the step ``config.dt_s``.
 
@@ -266,6 +286,10 @@ def simulate(
     controller_start_step
         Step at which the controllers are first stepped (before it the commands are 0): a
         real-time ECU that started after the plant (:mod:`hil.logs.applied`). The objects step it.
+    record
+        What the result keeps: ``"states"`` (default: ``states``, ``e_y_m``, ``steer_rad``),
+        ``"traces"`` (``e_y_m`` and ``steer_rad``; ``states`` is ``None``) or ``"metrics"``
+        (only ``metrics``; the kernel then steps the runs in small blocks into reused buffers).
     """
     from hil.sim.kernel import dispatch
 
@@ -274,10 +298,12 @@ def simulate(
         if engine == "kernel":
             raise SimulationError("the kernel starts the controllers at step 0")
 
+    if record not in ("states", "traces", "metrics"):
+        raise SimulationError(f"unknown record {record!r}; choose one of states, traces, metrics")
     fast = dispatch(engine, runs, config=config, settle_s=settle_s, divergence_bound_m=divergence_bound_m,
                     delay_fwd=delay_fwd, delay_back=delay_back, delay_rho=delay_rho,
                     measurement_quantizer=measurement_quantizer,
-                    command_quantizer=command_quantizer, progress=progress)
+                    command_quantizer=command_quantizer, progress=progress, record=record)
     if fast is not None:
         return fast
     runs = list(runs)
@@ -285,10 +311,7 @@ def simulate(
         raise SimulationError("no runs to simulate")
     dt = config.dt_s
     n_runs = len(runs)
-    # The robust CDOB's curvature delay: the run's nominal plant->ECU delay (a delay model's
-    # first step is not it: a stream has no frame yet at step 0).
-    keys = [_controller_key(r, round(r.delay_back_s / dt)) for r in runs]
-    order = sorted(range(n_runs), key=lambda i: (keys[i][0], keys[i][1], keys[i][2], keys[i][3]))
+    order, groups = batch_controllers(runs, config)
     inverse = np.argsort(order)
     sruns = [runs[i] for i in order]
 
@@ -299,8 +322,6 @@ def simulate(
     fwd = _Reordered(fwd, order) if delay_fwd is not None else fwd
     back = _Reordered(back, order) if delay_back is not None else back
     rho_delay = back if delay_rho is None else _Reordered(delay_rho, order)
-    known = np.array([_known_delay_steps(r, dt) for r in sruns], dtype=np.int64)
-    groups = _groups(sruns, [keys[i] for i in order], config, known)
     plants = _plants(sruns, config)
     rho, w, noise = _exogenous(sruns, t, config)
     measured = np.array([r.curvature_source == "measured" for r in sruns])
@@ -314,6 +335,10 @@ def simulate(
         run_metrics(e_y[i, : n_steps[i]], steer[i, : n_steps[i]], dt, divergence_bound_m=divergence_bound_m)
         for i in range(n_runs)
     ]
+    if record != "states":  # what the kernel would have kept
+        result.states = None
+        if record == "metrics":
+            result.e_y_m = result.steer_rad = None
     return result
 
 

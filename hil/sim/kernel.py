@@ -1,13 +1,30 @@
 """The batched simulator on the compiled kernel: :func:`hil.sim.closed_loop.simulate`'s loop, in C.
 
 Same runs, same signal flow, same results (``tests/test_kernel.py`` proves the
-traces equal the objects' to 1e-12 for every controller, path, delay model and
-quantizer setting); only the stepping moves from numpy calls on the controller
-objects to one C loop per run (``_kernel.c``), whose parameters are read from
-those very objects (:mod:`hil.sim.kernel_pack`). Delays enter as per-step
-delay index arrays (``DelayModel.steps_at(k)`` for every ``k``), which covers
-constant, time-varying and lossy (a lost frame is a hold: one more step of
-delay) links alike.
+traces equal the objects' for every controller, plant, disturbance, noise,
+delay model, delay estimator and quantizer setting); only the stepping moves
+from numpy calls on the controller objects to one C loop per run
+(``_kernel.c``), whose parameters are read from those very objects
+(:mod:`hil.sim.kernel_pack`), batched exactly as the objects are batched
+(:func:`~hil.sim.closed_loop.batch_controllers`: a predictor's filter time
+constant is its batch's).
+
+The exogenous inputs come from the objects too (:mod:`hil.sim.kernel_inputs`):
+the curvature at the plant's own station, the disturbance profiles
+(:meth:`hil.disturbance.Disturbance.inputs`) and the sensor noise (the run's
+seeded generator), as per-step arrays; delays as per-step delay index arrays
+(``DelayModel.steps_at(k)`` for every ``k``), which covers constant,
+time-varying and lossy (a lost frame is a hold: one more step of delay) links
+alike.
+
+The delay estimator runs in C (the same order statistics); when its estimate
+moves, a filtered predictor's new filter -- an exact rational design -- comes
+from the object's own ``set_delay_steps`` through a callback, the kernel goes
+on (:class:`hil.sim.kernel_pack.Designs`, measured in docs/sweep.md).
+
+What is recorded is the caller's choice (``record``): the state traces (the
+default, as the objects), only ``e_y`` and the command, or only the metrics
+(runs stepped in small blocks into reused buffers: what a sweep needs).
 
 :func:`dispatch` is the hook :func:`~hil.sim.closed_loop.simulate` calls: it
 returns ``None`` when the kernel cannot run the request (no compiled kernel, a
@@ -20,26 +37,32 @@ from __future__ import annotations
 import ctypes
 import logging
 import math
+import threading
 import time
 from collections.abc import Sequence
 
 import numpy as np
 
-from hil.control.factory import ControllerConfig, make_controller
+from hil.control.factory import ControllerConfig
 from hil.delay import ConstantDelay, DelayModel
 from hil.errors import SimulationError
-from hil.model import PathTrackingModel, PlantSpec
 from hil.sim import kernel_pack as kp
+from hil.sim.kernel_inputs import Inputs, step_table
 from hil.sim.kernel_lib import kernel_unavailable_reason, load_kernel
 from hil.sim.metrics import run_metrics
 
-__all__ = ["ENGINES", "dispatch", "simulate_kernel", "unsupported_reason", "step_table"]
+__all__ = ["ENGINES", "RECORDS", "dispatch", "simulate_kernel", "unsupported_reason", "step_table"]
 
 log = logging.getLogger("hil.sim")
 
 #: ``auto``: the kernel where it can, else the objects; ``kernel``: the kernel or an error; ``objects``: the objects.
 ENGINES = ("auto", "kernel", "objects")
+#: What a simulation keeps: ``states`` (and ``e_y``, command), ``traces`` (``e_y`` and command), ``metrics``.
+RECORDS = ("states", "traces", "metrics")
+#: Bytes of ``e_y`` + command traces a block of runs writes in ``record="metrics"`` (stays in cache).
+BLOCK_BYTES = 1 << 21
 _NOTICED: set[str] = set()
+_SCRATCH = threading.local()
 
 
 def _notice(reason: str) -> None:
@@ -53,9 +76,6 @@ def unsupported_reason(runs, measurement_quantizer=None, command_quantizer=None)
     for r in runs:
         if r.controller not in kp.PACKERS:
             return f"the simulator kernel has no step for controller {r.controller!r}"
-        disturbed = getattr(r, "disturbance", None) is not None and r.disturbance.active
-        if disturbed or getattr(r, "estimate_delay", False) or getattr(r, "plant", PlantSpec()) != PlantSpec():
-            return "the simulator kernel has no plant other than the model, disturbance or delay estimate (issue 8)"
     for q in (measurement_quantizer, command_quantizer):
         if kp.pack_quantizer(q) is None:
             return "a quantizer is an opaque function (the kernel takes hil.quantize.UniformQuantizer)"
@@ -80,23 +100,14 @@ def dispatch(engine: str, runs: Sequence, **kw):
     return simulate_kernel(runs, **kw)
 
 
-def step_table(model: DelayModel, n_runs: int, n_steps: int) -> tuple[np.ndarray, int]:
-    """Per-step delays of every run as ``(table, stride)``: ``table[i, k * stride]`` (int64).
-
-    A :class:`~hil.delay.ConstantDelay` is one column (stride 0); any other model
-    is asked ``steps_at(k)`` once for every step, in order.
-    """
-    if isinstance(model, ConstantDelay):
-        table, stride = np.broadcast_to(model.steps_at(0), (n_runs,)).reshape(n_runs, 1), 0
-    else:
-        table = np.empty((n_steps, n_runs), dtype=np.int64)
-        for k in range(n_steps):
-            table[k] = np.broadcast_to(model.steps_at(k), (n_runs,))
-        table, stride = table.T, 1
-    table = np.ascontiguousarray(table, dtype=np.int64)
-    if table.size and (table.min() < 0 or table.max() > model.max_steps):
-        raise SimulationError(f"delay model gave steps outside 0..{model.max_steps} (its max_steps)")
-    return table, stride
+def _scratch(n_runs: int, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """This thread's reused ``e_y`` and command buffers for a block of runs (grown, never shrunk)."""
+    have = getattr(_SCRATCH, "buf", None)
+    if have is None or have.shape[1] < n_runs or have.shape[2] < n_steps:
+        have = np.empty((2, max(n_runs, 1 if have is None else have.shape[1]),
+                         max(n_steps, 0 if have is None else have.shape[2])))
+        _SCRATCH.buf = have
+    return have[0, :n_runs, :n_steps], have[1, :n_runs, :n_steps]
 
 
 def simulate_kernel(
@@ -111,13 +122,16 @@ def simulate_kernel(
     measurement_quantizer=None,
     command_quantizer=None,
     progress=None,
+    record: str = "states",
     timings: dict | None = None,
 ):
     """:func:`hil.sim.closed_loop.simulate` on the compiled kernel (same parameters, same :class:`SimResult`).
 
-    ``timings``, if given, receives ``c_s``: the wall time spent inside the C loop (benchmarks).
+    ``timings``, if given, receives ``c_s`` (the wall time inside the C loop), ``pack_s``
+    (building and packing the objects and inputs) and ``designs`` (filters the delay
+    estimates asked for): benchmarks.
     """
-    from hil.sim.closed_loop import SimResult, _known_delay_steps
+    from hil.sim.closed_loop import SimResult, batch_controllers
 
     lib = load_kernel()
     if lib is None:
@@ -125,9 +139,12 @@ def simulate_kernel(
     runs = list(runs)
     if not runs:
         raise SimulationError("no runs to simulate")
+    if record not in RECORDS:
+        raise SimulationError(f"unknown record {record!r}; choose one of {', '.join(RECORDS)}")
     why = unsupported_reason(runs, measurement_quantizer, command_quantizer)
     if why:
         raise SimulationError(why)
+    p0 = time.perf_counter()
     dt = config.dt_s
     n_runs = len(runs)
     n_steps = np.array([math.ceil(round((r.duration_s + settle_s) / dt, 6)) for r in runs], dtype=np.int64)
@@ -140,60 +157,70 @@ def simulate_kernel(
     fwd_tab, fwd_stride = step_table(fwd, n_runs, n_max)
     back_tab, back_stride = step_table(back, n_runs, n_max)
     rho_tab, rho_stride = (back_tab, back_stride) if delay_rho is None else step_table(delay_rho, n_runs, n_max)
-    known = [_known_delay_steps(r, dt) for r in runs]  # the predictor's round trip, as the objects are told
 
-    rho_cache: dict = {}
-    plant_cache: dict = {}
-    ctrl_cache: dict = {}
+    order, groups = batch_controllers(runs, config)
+    designs = kp.Designs()
+    inputs = Inputs(config, t)
     recs = (kp.Run * n_runs)()
-    states = np.empty((n_runs, n_max, 4))
-    steer = np.empty((n_runs, n_max))
-    for i, r in enumerate(runs):
-        v = r.speed_mps
-        key = (id(r.path), v)
-        if key not in rho_cache:
-            rho_cache[key] = np.ascontiguousarray(r.path.curvature_at(v * t), dtype=float)
-        if v not in plant_cache:
-            plant_cache[v] = kp.pack_lti4(PathTrackingModel.at_speed(v, config.params).discretize(dt))
-        ckey = (r.controller, v)
-        if ckey not in ctrl_cache:
-            obj = make_controller(r.controller, speed_mps=v, config=config)
-            ctrl_cache[ckey] = kp.pack_controller(r.controller, obj)
-        rec = recs[i]
-        rec.plant = plant_cache[v]
-        rec.ctrl = ctrl_cache[ckey]
-        rec.ctrl.smith_steps = int(known[i])  # the one per-run number of a controller: what Smith is told
-        rec.rho = rho_cache[key].ctypes.data
-        rec.fwd, rec.fwd_stride, rec.fwd_max = fwd_tab[i].ctypes.data, fwd_stride, fwd.max_steps
-        rec.back, rec.back_stride, rec.back_max = back_tab[i].ctypes.data, back_stride, back.max_steps
-        rec.measured_rho = int(r.curvature_source == "measured")
-        rec.rho_delay, rec.rho_stride, rec.rho_max = rho_tab[i].ctypes.data, rho_stride, rho_model.max_steps
-        rec.states = states[i].ctypes.data
-        rec.steer = steer[i].ctypes.data
+    for g in groups:
+        for j in range(g.rows.start, g.rows.stop):
+            i = order[j]
+            r, rec = runs[i], recs[i]
+            rec.ctrl = kp.pack_controller(r.controller, g.controller, j - g.rows.start, designs)
+            rec.id = i
+            designs.bind(i, g.controller)
+            rec.plant, rec.rho, rec.noise, rec.w = inputs.of(r)
+            rec.fwd, rec.fwd_stride, rec.fwd_max = fwd_tab[i].ctypes.data, fwd_stride, fwd.max_steps
+            rec.back, rec.back_stride, rec.back_max = back_tab[i].ctypes.data, back_stride, back.max_steps
+            rec.measured_rho = int(r.curvature_source == "measured")
+            rec.rho_delay, rec.rho_stride, rec.rho_max = rho_tab[i].ctypes.data, rho_stride, rho_model.max_steps
     qm, qc = kp.pack_quantizer(measurement_quantizer), kp.pack_quantizer(command_quantizer)
-    size = ctypes.sizeof(kp.Run)
-    if lib.lib.hil_kernel_sizeof_run() != size:
+    if lib.lib.hil_kernel_sizeof_run() != ctypes.sizeof(kp.Run):
         raise SimulationError("compiled kernel and hil.sim.kernel_pack disagree on the run record layout")
-    chunk = max(1, n_runs // 50) if progress is not None else n_runs
-    base = ctypes.addressof(recs)
-    c0 = time.perf_counter()
-    for start in range(0, n_runs, chunk):
+    pack_s = time.perf_counter() - p0
+
+    states = np.empty((n_runs, n_max, 4)) if record == "states" else None
+    e_y = states[:, :, 3] if states is not None else (np.empty((n_runs, n_max)) if record == "traces" else None)
+    steer = np.empty((n_runs, n_max)) if record != "metrics" else None
+    metrics: list = []
+
+    def run_block(start: int, count: int) -> None:
+        if record == "metrics":
+            ys, us = _scratch(count, n_max)
+        for b in range(count):
+            rec = recs[start + b]
+            if record == "states":
+                rec.states, rec.e_y, rec.steer = states[start + b].ctypes.data, None, steer[start + b].ctypes.data
+            else:
+                y_row, u_row = (ys[b], us[b]) if record == "metrics" else (e_y[start + b], steer[start + b])
+                rec.states, rec.e_y, rec.steer = None, y_row.ctypes.data, u_row.ctypes.data
+        base = ctypes.addressof(recs) + start * ctypes.sizeof(kp.Run)
+        c0 = time.perf_counter()
+        rc = lib.lib.hil_kernel_run(base, count, n_max, ctypes.byref(qm), ctypes.byref(qc), designs.callback)
+        c_s[0] += time.perf_counter() - c0
+        if rc:
+            if designs.error is not None:
+                raise designs.error
+            raise SimulationError(f"simulator kernel failed: {kp.ERRORS.get(rc, f'code {rc}')}")
+        if record == "metrics":
+            metrics.extend(run_metrics(ys[b, : n_steps[start + b]], us[b, : n_steps[start + b]], dt,
+                                       divergence_bound_m=divergence_bound_m) for b in range(count))
+
+    if record == "metrics":
+        block = max(1, BLOCK_BYTES // (16 * n_max))
+    else:
+        block = max(1, n_runs // 50) if progress is not None else n_runs
+    c_s = [0.0]
+    for start in range(0, n_runs, block):
         if progress is not None:
             progress(start / n_runs)
-        count = min(chunk, n_runs - start)
-        rc = lib.lib.hil_kernel_run(base + start * size, count, n_max, ctypes.byref(qm), ctypes.byref(qc))
-        if rc:
-            raise SimulationError(f"simulator kernel failed (code {rc})")
-    if timings is not None:
-        timings["c_s"] = time.perf_counter() - c0
+        run_block(start, min(block, n_runs - start))
     if progress is not None:
         progress(1.0)
-
-    e_y = states[:, :, 3]
-    result = SimResult(runs=runs, dt_s=dt, t_s=t, e_y_m=e_y, steer_rad=steer, states=states, n_steps=n_steps,
-                       engine="kernel")
-    result.metrics = [
-        run_metrics(e_y[i, : n_steps[i]], steer[i, : n_steps[i]], dt, divergence_bound_m=divergence_bound_m)
-        for i in range(n_runs)
-    ]
-    return result
+    if record != "metrics":
+        metrics = [run_metrics(e_y[i, : n_steps[i]], steer[i, : n_steps[i]], dt, divergence_bound_m=divergence_bound_m)
+                   for i in range(n_runs)]
+    if timings is not None:
+        timings.update(c_s=c_s[0], pack_s=pack_s, designs=designs.calls)
+    return SimResult(runs=runs, dt_s=dt, t_s=t, e_y_m=e_y, steer_rad=steer, states=states, n_steps=n_steps,
+                     metrics=metrics, engine="kernel")

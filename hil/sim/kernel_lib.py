@@ -31,15 +31,18 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["KernelLib", "load_kernel", "kernel_unavailable_reason", "SOURCE", "COMPILE_FLAGS"]
+__all__ = ["KernelLib", "load_kernel", "kernel_unavailable_reason", "SOURCE", "COMPILE_FLAGS", "DESIGN_FN"]
 
 log = logging.getLogger("hil.sim")
 
 SOURCE = Path(__file__).with_name("_kernel.c")
 #: The ABI this Python side speaks (``HIL_KERNEL_ABI`` in the C source).
-ABI = 2
+ABI = 3
 #: Flags of every build (setup.py passes the same): no FMA contraction, no reassociation.
 COMPILE_FLAGS = ("-O3", "-ffp-contract=off", "-fno-fast-math")
+#: ``hil_design_fn``: ``int64 design(run_id, delay_steps, double *weights, double *p_bar, int64 capacity)``.
+DESIGN_FN = ctypes.CFUNCTYPE(ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(ctypes.c_double),
+                             ctypes.POINTER(ctypes.c_double), ctypes.c_int64)
 
 
 @dataclass
@@ -68,7 +71,7 @@ def _open(path: Path, digest: str) -> ctypes.CDLL | None:
         lib.hil_kernel_sizeof_run.restype = ctypes.c_int64
         lib.hil_kernel_run.restype = ctypes.c_int64
         lib.hil_kernel_run.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p,
-                                       ctypes.c_void_p]
+                                       ctypes.c_void_p, DESIGN_FN]
     except (OSError, AttributeError):
         return None
     if lib.hil_kernel_abi() != ABI or lib.hil_kernel_source_hash().decode() != digest:
