@@ -86,13 +86,14 @@ def _run_robustness(args: argparse.Namespace) -> int:
     rows_sel, faults = _selection(args)
     out = args.out or FsPath("out/robustness")
     out.mkdir(parents=True, exist_ok=True)
-    matrix = run_robustness(controllers=rows_sel, faults=faults,
+    matrix = run_robustness(controllers=rows_sel, faults=faults, engine=args.engine,
                             progress=Progress(f"simulating {len(rows_sel) * len(faults)} runs"))
     rows = matrix.rows()
     write_robustness_csv(rows, out / "robustness.csv")
     files = [out / "robustness.csv"]
     if not (args.controller or args.fault):
-        study = run_estimator_study(progress=Progress("estimator study (true 0.15 s, 0.1 s configured)"))
+        study = run_estimator_study(progress=Progress("estimator study (true 0.15 s, 0.1 s configured)"),
+                                    engine=args.engine)
         write_robustness_csv(study, out / "estimator.csv", ("controller", "estimate_delay", "delay_uncertainty")
                              + ROBUSTNESS_COLUMNS[2:])
         files.append(out / "estimator.csv")

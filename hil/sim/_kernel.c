@@ -440,8 +440,10 @@ static int set_delay(const hil_run *r, hil_ctrl *c, ctrl_state *s, int64_t d, hi
     c->delay_steps = d;
     if (c->kind != HIL_FSP && c->kind != HIL_RCDOB) return HIL_OK;
     if (design == NULL) return HIL_EDESIGN;
-    int64_t n = design(r->id, d, s->weights, s->p_bar, c->p_capacity);
+    double weights[3];   /* the state's address does not escape to the callback */
+    int64_t n = design(r->id, d, weights, s->p_bar, c->p_capacity);
     if (n < 1 || n > c->p_capacity) return HIL_EDESIGN;
+    memcpy(s->weights, weights, sizeof weights);
     s->p_len = n;
     return HIL_OK;
 }
@@ -459,9 +461,11 @@ static inline __attribute__((always_inline)) int run_loop(const hil_run *r, hil_
                                                           hil_design_fn design, const int64_t kind, const int plain)
 {
     double x[HIL_NX_MAX] = {0.0, 0.0, 0.0, 0.0, 0.0};
+    /* restrict: the records written never alias the loop's state (so it stays in registers) */
+    double *restrict states = r->states, *restrict e_y = r->e_y, *restrict steer = r->steer;
     for (int64_t k = 0; k < n_steps; k++) {
-        if (r->states) memcpy(r->states + 4 * k, x, 4 * sizeof(double));
-        if (r->e_y) r->e_y[k] = x[3];
+        if (states) memcpy(states + 4 * k, x, 4 * sizeof(double));
+        if (e_y) e_y[k] = x[3];
         double rho_k = r->rho[k];
         int64_t d_back = r->back[k * r->back_stride];
         double y_sent = x[3];
@@ -482,7 +486,7 @@ static inline __attribute__((always_inline)) int run_loop(const hil_run *r, hil_
             }
         }
         double u = ctrl_update(c, s, y, rho_c, kind);
-        if (r->steer) r->steer[k] = u;
+        if (steer) steer[k] = u;
         double u_sent = plain ? u : quantize(qc, u);
         double u_plant = ring_push_read(&lines->fwd, u_sent, r->fwd[k * r->fwd_stride]);
         if (plain) plant4_step(&r->plant, x, u_plant, rho_k);

@@ -16,6 +16,8 @@ order). Equal inputs are built once and shared.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from hil.control.factory import ControllerConfig
@@ -42,8 +44,7 @@ class Inputs:
         disturbed = run.disturbance is not None and run.disturbance.active
         key = (params, speed, run.plant.actuator.lag_s, disturbed)
         if key not in self._plants:
-            plant = DiscretePlant(params, speed, self.config.dt_s, run.plant.actuator.lag_s)
-            self._plants[key] = kp.pack_plant(plant, disturbed)
+            self._plants[key] = _packed_plant(params, speed, self.config.dt_s, run.plant.actuator.lag_s, disturbed)
         return self._plants[key], params.mass_kg
 
     def curvature(self, run) -> np.ndarray:
@@ -66,6 +67,12 @@ class Inputs:
         disturbed = run.disturbance is not None and run.disturbance.active
         w = self._held(run.disturbance.inputs(self.t, mass)) if disturbed else None
         return plant, rho, noise, w
+
+
+@lru_cache(maxsize=512)
+def _packed_plant(params, speed_mps: float, dt_s: float, lag_s: float, disturbed: bool) -> kp.Plant:
+    """The packed :class:`DiscretePlant` (its matrix exponential once per process, not once per call)."""
+    return kp.pack_plant(DiscretePlant(params, speed_mps, dt_s, lag_s), disturbed)
 
 
 def step_table(model: DelayModel, n_runs: int, n_steps: int) -> tuple[np.ndarray, int]:

@@ -132,8 +132,9 @@ def run_robustness(
     faults: Sequence[Fault] = FAULTS,
     config: ControllerConfig = ControllerConfig(),
     progress: ProgressFn | None = None,
+    engine: str = "auto",
 ) -> RobustnessMatrix:
-    """Simulate every controller under every fault in one batch."""
+    """Simulate every controller under every fault in one batch (``engine``: see :func:`simulate`)."""
     from hil.paths import get_path
 
     path = get_path(PATH)
@@ -150,9 +151,8 @@ def run_robustness(
                                  plant=f.plant, disturbance=f.disturbance, known_delay_steps=known,
                                  estimate_delay=est))
             delays.append(steps[f.name])
-    # The objects: the faults need the plant, disturbance and estimator inputs the kernel lacks.
     result = simulate(specs, config=config, settle_s=settle, delay_fwd=StreamDelay(np.stack(delays)),
-                      progress=progress, engine="objects")
+                      progress=progress, engine=engine)
     return RobustnessMatrix(cells=cells, result=result)
 
 
@@ -201,7 +201,7 @@ def table_text(rows: list[dict]) -> str:
 
 
 def run_estimator_study(*, config: ControllerConfig = ControllerConfig(), fault: str = "delay_0p15",
-                        progress: ProgressFn | None = None) -> list[dict]:
+                        progress: ProgressFn | None = None, engine: str = "auto") -> list[dict]:
     """What the online delay estimate buys under ``fault`` (true 0.15 s, 0.1 s configured).
 
     Rows: the Smith predictor with and without the estimate; the filtered Smith
@@ -217,7 +217,7 @@ def run_estimator_study(*, config: ControllerConfig = ControllerConfig(), fault:
              (config, "fsp_pid", True, config.robust.estimated_delay_uncertainty)]
     out = []
     for cfg, ctrl, est, kappa in cases:
-        m = run_robustness(controllers=[(ctrl, est)], faults=[f], config=cfg)
+        m = run_robustness(controllers=[(ctrl, est)], faults=[f], config=cfg, engine=engine)
         row = m.rows()[0]
         out.append(row | {"delay_uncertainty": kappa if kappa is not None else ""})
         if progress is not None:

@@ -85,9 +85,10 @@ def run_chunk(chunk_id: int, items: list[tuple[int, tuple, object]], axis_keys: 
         if _constant_links(plan):
             groups.setdefault((config, settle), []).append(j)
         else:
-            results[j] = simulate_scenario(plan, engine=engine).metrics[0]
+            results[j] = simulate_scenario(plan, engine=engine, record="metrics").metrics[0]
     for (config, settle), members in groups.items():
-        result = simulate([inputs[j][0] for j in members], config=config, settle_s=settle, engine=engine)
+        result = simulate([inputs[j][0] for j in members], config=config, settle_s=settle, engine=engine,
+                          record="metrics")  # a row per run: no traces
         results.update(zip(members, result.metrics))
     rows = []
     for j, (index, values, _) in enumerate(items):
