@@ -1,6 +1,6 @@
 """Benchmark: the simulator's engines and the commands' start-up, side by side in one run.
 
-    python3 benchmarks/bench_sim.py [--repeat 5] [--skip-per-step] [--json out/bench_sim.json]
+    python3 benchmarks/bench_sim.py [--repeat 5] [--skip-per-step] [--skip-robustness] [--json out/bench_sim.json]
 
 All on the paper matrix (30 runs, 445,960 steps at 1 kHz) unless said:
 
@@ -11,9 +11,15 @@ All on the paper matrix (30 runs, 445,960 steps at 1 kHz) unless said:
   run, as the ECU and plant processes step them;
 * ``C reference``: the plainest single-threaded C loop of one controller (benchmarks/c_reference.c,
   compiled here with the kernel's flags) against the kernel's C loop on the same 200 runs of the
-  SLC, modified CDOB + PID, 0.1 s input delay;
+  SLC, modified CDOB + PID, 0.1 s input delay, interleaved, best of ``--repeat``: the kernel
+  recording what the metrics need (``record="metrics"``, as ``hil sweep``) and the full states
+  (``record="states"``, the default);
+* the robustness matrix (issue 8: 9 controller rows x 7 faults, 20 s each, 1.26 M steps) on the
+  kernel and on the objects, and what the delay estimator's redesigns cost (the kernel's callback
+  against designing every delay up front, and against leaving those runs to the objects);
 * the kernel's first-run build (``cc`` into a fresh cache) and the commands' wall time in fresh
-  processes: ``hil --help``, ``hil sim --paper --no-plots``, ``hil sim --paper``.
+  processes: ``hil --help``, ``hil sim --paper --no-plots``, ``hil sim --paper``,
+  ``hil sim --robustness --no-plots`` (kernel and ``--engine objects``).
 
 Goals (issue 10): ``hil sim --paper --no-plots`` <= 0.5 s and >= 20x the per-step loop; with
 figures <= 2 s; kernel >= 20 M plant steps/s on one core; ``hil --help`` <= 0.3 s.
@@ -70,7 +76,7 @@ def per_step_loop(specs, config: ControllerConfig, settle_s: float = 3.0) -> int
 
 
 def c_reference(n_runs: int = 200, repeat: int = 5) -> dict:
-    """The kernel's C loop and the plain C reference on the same runs, best of ``repeat`` each."""
+    """The plain C reference and the kernel's C loop (both records) on the same runs, interleaved, best of N."""
     lib_path = Path(tempfile.mkdtemp()) / "c_reference.so"
     subprocess.run(["cc", *kernel_lib.COMPILE_FLAGS, "-shared", "-fPIC", str(HERE / "c_reference.c"), "-o",
                     str(lib_path)], check=True)
@@ -85,27 +91,90 @@ def c_reference(n_runs: int = 200, repeat: int = 5) -> dict:
     plant = PathTrackingModel.at_speed(10.0).discretize(config.dt_s)
     pid, m, q = ctrl.feedback, ctrl.model, ctrl.q_filter
     p = np.concatenate([plant.a_d.ravel(), plant.b_u_d, plant.b_rho_d, m.a_d.ravel(), m.b_u_d, m.b_rho_d,
-                        [float(pid.kp), pid._ki_dt, float(pid._kd_gain), pid._d_pole, pid.limits.max_angle_rad,
+                        [float(pid.kp), float(pid.ki_dt), float(pid.kd_gain), pid.d_pole, pid.limits.max_angle_rad,
                          pid.limits.max_rate_rad_s * pid.dt_s], q.b, q.a])
     rho = np.ascontiguousarray(spec.path.curvature_at(10.0 * config.dt_s * np.arange(n)))
     e_y = np.empty(n)
-    ref_times, kernel_times = [], []
+    times: dict[str, list[float]] = {"reference": [], "metrics": [], "states": []}
     for _ in range(repeat):
         t0 = time.perf_counter()
         for _ in range(n_runs):
             ref.ref_run(p.ctypes.data, rho.ctypes.data, n, 100, e_y.ctypes.data)
-        ref_times.append(time.perf_counter() - t0)
-        tim: dict = {}
-        simulate_kernel([spec] * n_runs, config=config, timings=tim)
-        kernel_times.append(tim["c_s"])
+        times["reference"].append(time.perf_counter() - t0)
+        for record in ("metrics", "states"):
+            tim: dict = {}
+            simulate_kernel([spec] * n_runs, config=config, timings=tim, record=record)
+            times[record].append(tim["c_s"])
     steps = n_runs * n
+    best = {k: min(v) for k, v in times.items()}
     return {
         "steps": steps,
-        "reference_steps_per_s": steps / min(ref_times),
-        "kernel_steps_per_s": steps / min(kernel_times),
-        "kernel_over_reference": min(ref_times) / min(kernel_times),
+        "reference_steps_per_s": steps / best["reference"],
+        "kernel_steps_per_s": steps / best["metrics"],
+        "kernel_over_reference": best["reference"] / best["metrics"],
+        "kernel_states_steps_per_s": steps / best["states"],
+        "kernel_states_over_reference": best["reference"] / best["states"],
         "reference_vs_kernel_max_abs_e_y_m": float(np.abs(e_y - one.e_y_m[0]).max()),
     }
+
+
+def robustness_matrix(repeat: int = 3) -> dict:
+    """The robustness matrix on the kernel (best of ``repeat``) and on the objects, side by side."""
+    from hil.sim.robustness import robustness_runs
+
+    cells, specs, kw = robustness_runs()
+    out: dict = {"runs": len(specs)}
+    kern = []
+    for _ in range(repeat):
+        tim: dict = {}
+        t0 = time.perf_counter()
+        res = simulate_kernel(specs, timings=tim, **kw)
+        kern.append((time.perf_counter() - t0, tim))
+    wall_s, tim = min(kern, key=lambda x: x[0])
+    steps = int(res.n_steps.sum())
+    t0 = time.perf_counter()
+    obj = simulate(specs, engine="objects", **kw)
+    objects_s = time.perf_counter() - t0
+    out.update(steps=steps, kernel_wall_s=wall_s, kernel_pack_s=tim["pack_s"], kernel_c_s=tim["c_s"],
+               kernel_designs=tim["designs"], kernel_design_s=tim["design_s"], objects_wall_s=objects_s,
+               kernel_over_objects=objects_s / wall_s,
+               verdicts_differ=[f"{c[0]}{' + est.' if c[1] else ''} / {c[2].name}"
+                                for c, a, b in zip(cells, res.metrics, obj.metrics) if a.verdict != b.verdict])
+    return out
+
+
+def estimator_split() -> dict:
+    """What the delay estimator's redesigns cost, three ways, on the matrix's estimator rows.
+
+    ``callback``: the kernel runs the estimator and asks the object's ``set_delay_steps`` for a moved
+    estimate's filter (what it does); ``table``: design every delay the estimator may reach
+    (0..max_steps) before the run; ``objects``: leave estimator runs to the objects.
+    """
+    from hil.sim import kernel_pack
+    from hil.sim.closed_loop import batch_controllers
+    from hil.sim.robustness import CONTROLLERS, robustness_runs
+
+    rows = [r for r in CONTROLLERS if r[1]]
+    _, specs, kw = robustness_runs(controllers=rows)
+    tim: dict = {}
+    t0 = time.perf_counter()
+    simulate_kernel(specs, timings=tim, **kw)
+    callback_s = time.perf_counter() - t0
+    order, groups = batch_controllers(specs, kw["config"])
+    t0 = time.perf_counter()
+    for g in groups:
+        ctrl = g.controller
+        if specs[order[g.rows.start]].controller in ("fsp_pid", "rcdob_pid"):
+            designs = kernel_pack.Designs()
+            lo = getattr(ctrl, "curvature_delay_steps", 0)
+            for d in range(lo, ctrl.max_delay_steps + 1):
+                designs.design(ctrl, d)
+    table_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    simulate(specs, engine="objects", **kw)
+    objects_s = time.perf_counter() - t0
+    return {"runs": len(specs), "callback_wall_s": callback_s, "callback_designs": tim["designs"],
+            "callback_design_s": tim["design_s"], "table_extra_s": table_s, "objects_wall_s": objects_s}
 
 
 def wall(cmd: list[str], repeat: int) -> dict:
@@ -131,6 +200,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=5, help="repetitions (best is reported)")
     ap.add_argument("--skip-per-step", action="store_true", help="skip the ~11 s plain per-step loop")
+    ap.add_argument("--skip-robustness", action="store_true", help="skip the robustness matrix (~1 min on the objects)")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
     args = ap.parse_args()
 
@@ -161,13 +231,20 @@ def main() -> None:
         fig["per_step_wall_s"] = time.perf_counter() - t0
         fig["per_step_steps_per_s"] = steps / fig["per_step_wall_s"]
         fig["kernel_over_per_step"] = fig["per_step_wall_s"] / min(kern)
-    fig["c_reference"] = c_reference(repeat=args.repeat)
+    fig["c_reference"] = c_reference(repeat=max(args.repeat, 10))
+    if not args.skip_robustness:
+        fig["robustness"] = robustness_matrix()
+        fig["estimator_split"] = estimator_split()
     fig["kernel_first_build_s"] = first_build_s()
     hil = [sys.executable, "-m", "hil.cli.main"]
     with tempfile.TemporaryDirectory() as d:
         fig["cli_help"] = wall(hil + ["--help"], args.repeat)
         fig["cli_paper_no_plots"] = wall(hil + ["sim", "--paper", "--no-plots", "--out", d], args.repeat)
         fig["cli_paper_plots"] = wall(hil + ["sim", "--paper", "--out", d], max(1, args.repeat // 2))
+        if not args.skip_robustness:
+            rob = hil + ["sim", "--robustness", "--no-plots", "--out", d]
+            fig["cli_robustness"] = wall(rob, max(1, args.repeat // 2))
+            fig["cli_robustness_objects"] = wall(rob + ["--engine", "objects"], 1)
     if "per_step_wall_s" in fig:
         fig["paper_no_plots_cli_over_per_step"] = fig["per_step_wall_s"] / fig["cli_paper_no_plots"]["best_s"]
 
@@ -175,18 +252,32 @@ def main() -> None:
     print(f"paper matrix: {len(specs)} runs, {steps:,} steps at 1 kHz (load average {fig['load_avg_1m']:.1f})")
     print(f"  kernel   : {min(kern):7.3f} s  ({fig['kernel_steps_per_s'] / 1e6:.1f} M steps/s whole call; "
           f"C loop {fig['kernel_c_steps_per_s'] / 1e6:.1f} M steps/s)")
-    print(f"  objects  : {objects_s:7.3f} s  ({fig['objects_steps_per_s']:,.0f} steps/s)  kernel {fig['kernel_over_objects']:.0f}x")
+    print(f"  objects  : {objects_s:7.3f} s  ({fig['objects_steps_per_s']:,.0f} steps/s)  "
+          f"kernel {fig['kernel_over_objects']:.0f}x")
     if "per_step_wall_s" in fig:
         print(f"  per-step : {fig['per_step_wall_s']:7.3f} s  ({fig['per_step_steps_per_s']:,.0f} steps/s)  "
               f"kernel {fig['kernel_over_per_step']:.0f}x; `hil sim --paper --no-plots` "
               f"{fig['paper_no_plots_cli_over_per_step']:.1f}x")
-    print(f"  C reference (SLC, CDOB+PID, 0.1 s, {c['steps']:,} steps): {c['reference_steps_per_s'] / 1e6:.1f} M steps/s; "
-          f"kernel {c['kernel_steps_per_s'] / 1e6:.1f} M steps/s = {c['kernel_over_reference']:.2f}x the reference "
-          f"(traces agree to {c['reference_vs_kernel_max_abs_e_y_m']:.1g} m)")
+    print(f"  C reference (SLC, CDOB+PID, 0.1 s, {c['steps']:,} steps): {c['reference_steps_per_s'] / 1e6:.1f} "
+          f"M steps/s; kernel (metrics) {c['kernel_steps_per_s'] / 1e6:.1f} M steps/s = "
+          f"{c['kernel_over_reference']:.2f}x, kernel (states) {c['kernel_states_steps_per_s'] / 1e6:.1f} M steps/s = "
+          f"{c['kernel_states_over_reference']:.2f}x (traces agree to {c['reference_vs_kernel_max_abs_e_y_m']:.1g} m)")
+    if "robustness" in fig:
+        r, e = fig["robustness"], fig["estimator_split"]
+        print(f"robustness matrix: {r['runs']} runs, {r['steps']:,} steps: kernel {r['kernel_wall_s']:.2f} s "
+              f"(pack {r['kernel_pack_s']:.2f} s, C {r['kernel_c_s']:.2f} s, {r['kernel_designs']} redesigns "
+              f"{r['kernel_design_s']:.3f} s), objects {r['objects_wall_s']:.1f} s: "
+              f"kernel {r['kernel_over_objects']:.0f}x; "
+              f"verdicts that differ: {', '.join(r['verdicts_differ']) or 'none'}")
+        print(f"  estimator rows ({e['runs']} runs): kernel + design callback {e['callback_wall_s']:.2f} s "
+              f"({e['callback_designs']} designs, {e['callback_design_s']:.3f} s); designing every delay up front "
+              f"+{e['table_extra_s']:.1f} s; on the objects {e['objects_wall_s']:.1f} s")
     print(f"  kernel first build: {fig['kernel_first_build_s']:.2f} s")
     for key, label in (("cli_help", "hil --help"), ("cli_paper_no_plots", "hil sim --paper --no-plots"),
-                       ("cli_paper_plots", "hil sim --paper")):
-        print(f"  {label:<28}: best {fig[key]['best_s']:.2f} s, median {fig[key]['median_s']:.2f} s")
+                       ("cli_paper_plots", "hil sim --paper"), ("cli_robustness", "hil sim --robustness --no-plots"),
+                       ("cli_robustness_objects", "  ... --engine objects")):
+        if key in fig:
+            print(f"  {label:<31}: best {fig[key]['best_s']:.2f} s, median {fig[key]['median_s']:.2f} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(fig, indent=2) + "\n")

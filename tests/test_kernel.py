@@ -1,4 +1,4 @@
-"""The compiled kernel is the controller objects: the same traces for every controller, plant, fault, delay and estimator.
+"""The compiled kernel is the controller objects: the same traces for every controller, plant, fault and delay.
 
 One source of truth: :mod:`hil.sim.kernel` reads every coefficient from the
 objects :func:`hil.sim.closed_loop.batch_controllers` builds (batched as the

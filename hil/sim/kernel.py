@@ -43,7 +43,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from hil.control.factory import ControllerConfig
+from hil.control.factory import DELAY_CONTROLLERS, ControllerConfig
 from hil.delay import ConstantDelay, DelayModel
 from hil.errors import SimulationError
 from hil.sim import kernel_pack as kp
@@ -127,9 +127,9 @@ def simulate_kernel(
 ):
     """:func:`hil.sim.closed_loop.simulate` on the compiled kernel (same parameters, same :class:`SimResult`).
 
-    ``timings``, if given, receives ``c_s`` (the wall time inside the C loop), ``pack_s``
-    (building and packing the objects and inputs) and ``designs`` (filters the delay
-    estimates asked for): benchmarks.
+    ``timings``, if given, receives ``c_s`` (the wall time inside the C loop, the design
+    callbacks included), ``pack_s`` (building and packing the objects and inputs), ``designs``
+    and ``design_s`` (the filters the delay estimates asked for, and their time): benchmarks.
     """
     from hil.sim.closed_loop import SimResult, batch_controllers
 
@@ -162,18 +162,23 @@ def simulate_kernel(
     designs = kp.Designs()
     inputs = Inputs(config, t)
     recs = (kp.Run * n_runs)()
+    fwd_max, back_max, rho_max = fwd.max_steps, back.max_steps, rho_model.max_steps
     for g in groups:
+        name = runs[order[g.rows.start]].controller
+        shared = None if name in DELAY_CONTROLLERS else kp.pack_controller(name, g.controller, 0, designs)
         for j in range(g.rows.start, g.rows.stop):
             i = order[j]
             r, rec = runs[i], recs[i]
-            rec.ctrl = kp.pack_controller(r.controller, g.controller, j - g.rows.start, designs)
+            # a group shares gains and model; only a predictor's delay differs from row to row
+            row = j - g.rows.start
+            rec.ctrl = shared if shared is not None else kp.pack_controller(name, g.controller, row, designs)
             rec.id = i
             designs.bind(i, g.controller)
             rec.plant, rec.rho, rec.noise, rec.w = inputs.of(r)
-            rec.fwd, rec.fwd_stride, rec.fwd_max = fwd_tab[i].ctypes.data, fwd_stride, fwd.max_steps
-            rec.back, rec.back_stride, rec.back_max = back_tab[i].ctypes.data, back_stride, back.max_steps
+            rec.fwd, rec.fwd_stride, rec.fwd_max = fwd_tab[i].ctypes.data, fwd_stride, fwd_max
+            rec.back, rec.back_stride, rec.back_max = back_tab[i].ctypes.data, back_stride, back_max
             rec.measured_rho = int(r.curvature_source == "measured")
-            rec.rho_delay, rec.rho_stride, rec.rho_max = rho_tab[i].ctypes.data, rho_stride, rho_model.max_steps
+            rec.rho_delay, rec.rho_stride, rec.rho_max = rho_tab[i].ctypes.data, rho_stride, rho_max
     qm, qc = kp.pack_quantizer(measurement_quantizer), kp.pack_quantizer(command_quantizer)
     if lib.lib.hil_kernel_sizeof_run() != ctypes.sizeof(kp.Run):
         raise SimulationError("compiled kernel and hil.sim.kernel_pack disagree on the run record layout")
@@ -221,6 +226,6 @@ def simulate_kernel(
         metrics = [run_metrics(e_y[i, : n_steps[i]], steer[i, : n_steps[i]], dt, divergence_bound_m=divergence_bound_m)
                    for i in range(n_runs)]
     if timings is not None:
-        timings.update(c_s=c_s[0], pack_s=pack_s, designs=designs.calls)
+        timings.update(c_s=c_s[0], pack_s=pack_s, designs=designs.calls, design_s=designs.seconds)
     return SimResult(runs=runs, dt_s=dt, t_s=t, e_y_m=e_y, steer_rad=steer, states=states, n_steps=n_steps,
                      metrics=metrics, engine="kernel")

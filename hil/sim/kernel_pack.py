@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -212,6 +213,7 @@ class Designs:
         self._run_ctrl: dict[int, object] = {}
         self.error: BaseException | None = None
         self.calls = 0  # designs the kernel asked for (estimate changes)
+        self.seconds = 0.0  # time spent answering them
         self._fn = DESIGN_FN(self._design_into)
 
     def design(self, ctrl, d: int) -> tuple[np.ndarray, np.ndarray]:
@@ -245,6 +247,7 @@ class Designs:
         return self._fn
 
     def _design_into(self, run_id, d, weights, p_bar, capacity) -> int:
+        t0 = time.perf_counter()
         try:
             self.calls += 1
             w, p = self.design(self._run_ctrl[run_id], d)
@@ -256,6 +259,8 @@ class Designs:
         except BaseException as exc:  # noqa: BLE001 - raised by the caller once the C loop has returned
             self.error = self.error or exc
             return -1
+        finally:
+            self.seconds += time.perf_counter() - t0
 
 
 def pack_controller(name: str, ctrl, row: int = 0, designs: Designs | None = None) -> Ctrl:

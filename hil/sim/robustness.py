@@ -39,8 +39,8 @@ from hil.sim.closed_loop import ProgressFn, RunSpec, SimResult, simulate
 
 __all__ = [
     "alternating_delay", "Fault", "FAULTS", "CONTROLLERS", "GOALS",
-    "RobustnessMatrix", "run_robustness", "run_estimator_study", "write_robustness_csv", "goal_report",
-    "table_text", "row_label",
+    "RobustnessMatrix", "robustness_runs", "run_robustness", "run_estimator_study", "write_robustness_csv",
+    "goal_report", "table_text", "row_label",
     "ROBUSTNESS_COLUMNS",
 ]
 
@@ -126,20 +126,16 @@ class RobustnessMatrix:
         return out
 
 
-def run_robustness(
-    *,
+def robustness_runs(
     controllers: Sequence[tuple[str, bool]] = CONTROLLERS,
     faults: Sequence[Fault] = FAULTS,
     config: ControllerConfig = ControllerConfig(),
-    progress: ProgressFn | None = None,
-    engine: str = "auto",
-) -> RobustnessMatrix:
-    """Simulate every controller under every fault in one batch (``engine``: see :func:`simulate`)."""
+) -> tuple[list[tuple[str, bool, Fault]], list[RunSpec], dict]:
+    """The matrix's cells, their runs and the :func:`simulate` keywords (run-out, the faults' input delays)."""
     from hil.paths import get_path
 
     path = get_path(PATH)
     dt = config.dt_s
-    settle = RUN_S - path.length_m / SPEED_MPS
     n = math.ceil(round(RUN_S / dt, 6))
     known = round(CONFIGURED_DELAY_S / dt)
     steps = {f.name: f.delay_steps(n, dt) for f in faults}
@@ -151,9 +147,21 @@ def run_robustness(
                                  plant=f.plant, disturbance=f.disturbance, known_delay_steps=known,
                                  estimate_delay=est))
             delays.append(steps[f.name])
-    result = simulate(specs, config=config, settle_s=settle, delay_fwd=StreamDelay(np.stack(delays)),
-                      progress=progress, engine=engine)
-    return RobustnessMatrix(cells=cells, result=result)
+    kw = {"config": config, "settle_s": RUN_S - path.length_m / SPEED_MPS, "delay_fwd": StreamDelay(np.stack(delays))}
+    return cells, specs, kw
+
+
+def run_robustness(
+    *,
+    controllers: Sequence[tuple[str, bool]] = CONTROLLERS,
+    faults: Sequence[Fault] = FAULTS,
+    config: ControllerConfig = ControllerConfig(),
+    progress: ProgressFn | None = None,
+    engine: str = "auto",
+) -> RobustnessMatrix:
+    """Simulate every controller under every fault in one batch (``engine``: see :func:`simulate`)."""
+    cells, specs, kw = robustness_runs(controllers, faults, config)
+    return RobustnessMatrix(cells=cells, result=simulate(specs, progress=progress, engine=engine, **kw))
 
 
 def write_robustness_csv(rows: list[dict], file: FsPath, columns: Sequence[str] = ROBUSTNESS_COLUMNS) -> None:
