@@ -131,7 +131,7 @@ def simulate_kernel(
     callbacks included), ``pack_s`` (building and packing the objects and inputs), ``designs``
     and ``design_s`` (the filters the delay estimates asked for, and their time): benchmarks.
     """
-    from hil.sim.closed_loop import SimResult, batch_controllers
+    from hil.sim.closed_loop import SimResult
 
     lib = load_kernel()
     if lib is None:
@@ -146,86 +146,109 @@ def simulate_kernel(
         raise SimulationError(why)
     p0 = time.perf_counter()
     dt = config.dt_s
-    n_runs = len(runs)
     n_steps = np.array([math.ceil(round((r.duration_s + settle_s) / dt, 6)) for r in runs], dtype=np.int64)
-    n_max = int(n_steps.max())
-    t = np.arange(n_max) * dt
-
+    t = np.arange(int(n_steps.max())) * dt
     fwd = delay_fwd or ConstantDelay([r.delay_fwd_s for r in runs], dt, "ECU->plant delay")
     back = delay_back or ConstantDelay([r.delay_back_s for r in runs], dt, "plant->ECU delay")
-    rho_model = back if delay_rho is None else delay_rho
-    fwd_tab, fwd_stride = step_table(fwd, n_runs, n_max)
-    back_tab, back_stride = step_table(back, n_runs, n_max)
-    rho_tab, rho_stride = (back_tab, back_stride) if delay_rho is None else step_table(delay_rho, n_runs, n_max)
-
-    order, groups = batch_controllers(runs, config)
-    designs = kp.Designs()
-    inputs = Inputs(config, t)
-    recs = (kp.Run * n_runs)()
-    fwd_max, back_max, rho_max = fwd.max_steps, back.max_steps, rho_model.max_steps
-    for g in groups:
-        name = runs[order[g.rows.start]].controller
-        shared = None if name in DELAY_CONTROLLERS else kp.pack_controller(name, g.controller, 0, designs)
-        for j in range(g.rows.start, g.rows.stop):
-            i = order[j]
-            r, rec = runs[i], recs[i]
-            # a group shares gains and model; only a predictor's delay differs from row to row
-            row = j - g.rows.start
-            rec.ctrl = shared if shared is not None else kp.pack_controller(name, g.controller, row, designs)
-            rec.id = i
-            designs.bind(i, g.controller)
-            rec.plant, rec.rho, rec.noise, rec.w = inputs.of(r)
-            rec.fwd, rec.fwd_stride, rec.fwd_max = fwd_tab[i].ctypes.data, fwd_stride, fwd_max
-            rec.back, rec.back_stride, rec.back_max = back_tab[i].ctypes.data, back_stride, back_max
-            rec.measured_rho = int(r.curvature_source == "measured")
-            rec.rho_delay, rec.rho_stride, rec.rho_max = rho_tab[i].ctypes.data, rho_stride, rho_max
+    batch = _Batch(runs, config, t, fwd, back, delay_rho)
     qm, qc = kp.pack_quantizer(measurement_quantizer), kp.pack_quantizer(command_quantizer)
     if lib.lib.hil_kernel_sizeof_run() != ctypes.sizeof(kp.Run):
         raise SimulationError("compiled kernel and hil.sim.kernel_pack disagree on the run record layout")
     pack_s = time.perf_counter() - p0
 
+    n_runs, n_max = len(runs), t.size
     states = np.empty((n_runs, n_max, 4)) if record == "states" else None
     e_y = states[:, :, 3] if states is not None else (np.empty((n_runs, n_max)) if record == "traces" else None)
     steer = np.empty((n_runs, n_max)) if record != "metrics" else None
+
+    def metrics_of(ys, us, first: int) -> list:
+        return [run_metrics(ys[b, : n_steps[first + b]], us[b, : n_steps[first + b]], dt,
+                            divergence_bound_m=divergence_bound_m) for b in range(len(ys))]
+
     metrics: list = []
-
-    def run_block(start: int, count: int) -> None:
-        if record == "metrics":
-            ys, us = _scratch(count, n_max)
-        for b in range(count):
-            rec = recs[start + b]
-            if record == "states":
-                rec.states, rec.e_y, rec.steer = states[start + b].ctypes.data, None, steer[start + b].ctypes.data
-            else:
-                y_row, u_row = (ys[b], us[b]) if record == "metrics" else (e_y[start + b], steer[start + b])
-                rec.states, rec.e_y, rec.steer = None, y_row.ctypes.data, u_row.ctypes.data
-        base = ctypes.addressof(recs) + start * ctypes.sizeof(kp.Run)
-        c0 = time.perf_counter()
-        rc = lib.lib.hil_kernel_run(base, count, n_max, ctypes.byref(qm), ctypes.byref(qc), designs.callback)
-        c_s[0] += time.perf_counter() - c0
-        if rc:
-            if designs.error is not None:
-                raise designs.error
-            raise SimulationError(f"simulator kernel failed: {kp.ERRORS.get(rc, f'code {rc}')}")
-        if record == "metrics":
-            metrics.extend(run_metrics(ys[b, : n_steps[start + b]], us[b, : n_steps[start + b]], dt,
-                                       divergence_bound_m=divergence_bound_m) for b in range(count))
-
-    if record == "metrics":
+    if record == "metrics":  # blocks of runs into this thread's reused buffers, each block's metrics at once
         block = max(1, BLOCK_BYTES // (16 * n_max))
+        for start, count in _blocks(n_runs, block, progress):
+            ys, us = _scratch(count, n_max)
+            batch.run(lib, start, [(None, ys[b], us[b]) for b in range(count)], qm, qc)
+            metrics += metrics_of(ys, us, start)
     else:
+        rows = [(None if states is None else states[i], None if states is not None else e_y[i], steer[i])
+                for i in range(n_runs)]
         block = max(1, n_runs // 50) if progress is not None else n_runs
-    c_s = [0.0]
-    for start in range(0, n_runs, block):
-        if progress is not None:
-            progress(start / n_runs)
-        run_block(start, min(block, n_runs - start))
-    if progress is not None:
-        progress(1.0)
-    if record != "metrics":
-        metrics = [run_metrics(e_y[i, : n_steps[i]], steer[i, : n_steps[i]], dt, divergence_bound_m=divergence_bound_m)
-                   for i in range(n_runs)]
+        for start, count in _blocks(n_runs, block, progress):
+            batch.run(lib, start, rows[start:start + count], qm, qc)
+        metrics = metrics_of(e_y, steer, 0)
     if timings is not None:
-        timings.update(c_s=c_s[0], pack_s=pack_s, designs=designs.calls, design_s=designs.seconds)
+        timings.update(c_s=batch.c_s, pack_s=pack_s, designs=batch.designs.calls, design_s=batch.designs.seconds)
     return SimResult(runs=runs, dt_s=dt, t_s=t, e_y_m=e_y, steer_rad=steer, states=states, n_steps=n_steps,
                      metrics=metrics, engine="kernel")
+
+
+def _blocks(n_runs: int, block: int, progress):
+    """``(start, count)`` of each block of runs, reporting progress about 50 times (and 1.0 at the end)."""
+    step = max(block, n_runs // 50)
+    next_report = 0
+    for start in range(0, n_runs, block):
+        if progress is not None and start >= next_report:
+            progress(start / n_runs)
+            next_report = start + step
+        yield start, min(block, n_runs - start)
+    if progress is not None:
+        progress(1.0)
+
+
+class _Batch:
+    """The run records of one kernel call and everything they point into (alive while the C loop runs).
+
+    Controllers are packed from the objects :func:`~hil.sim.closed_loop.batch_controllers` builds,
+    row by row (a group shares gains and model; only a predictor's delay differs between rows).
+    """
+
+    def __init__(self, runs: list, config: ControllerConfig, t: np.ndarray, fwd: DelayModel, back: DelayModel,
+                 delay_rho: DelayModel | None) -> None:
+        from hil.sim.closed_loop import batch_controllers
+
+        n_runs, n_max = len(runs), t.size
+        rho_model = back if delay_rho is None else delay_rho
+        self.tables = [step_table(fwd, n_runs, n_max), step_table(back, n_runs, n_max)]
+        self.tables.append(self.tables[1] if delay_rho is None else step_table(delay_rho, n_runs, n_max))
+        maxima = (fwd.max_steps, back.max_steps, rho_model.max_steps)
+        self.designs, self.inputs = kp.Designs(), Inputs(config, t)
+        self.recs = (kp.Run * n_runs)()
+        self.c_s = 0.0
+        order, groups = batch_controllers(runs, config)
+        for g in groups:
+            name = runs[order[g.rows.start]].controller
+            shared = None if name in DELAY_CONTROLLERS else kp.pack_controller(name, g.controller, 0, self.designs)
+            for j in range(g.rows.start, g.rows.stop):
+                i = order[j]
+                rec = self.recs[i]
+                rec.ctrl = (shared if shared is not None
+                            else kp.pack_controller(name, g.controller, j - g.rows.start, self.designs))
+                rec.id = i
+                self.designs.bind(i, g.controller)
+                self._fill(rec, runs[i], i, maxima)
+
+    def _fill(self, rec, run, i: int, maxima: tuple[int, int, int]) -> None:
+        (fwd, fs), (back, bs), (rho, rs) = self.tables
+        rec.plant, rec.rho, rec.noise, rec.w = self.inputs.of(run)
+        rec.fwd, rec.fwd_stride, rec.fwd_max = fwd[i].ctypes.data, fs, maxima[0]
+        rec.back, rec.back_stride, rec.back_max = back[i].ctypes.data, bs, maxima[1]
+        rec.measured_rho = int(run.curvature_source == "measured")
+        rec.rho_delay, rec.rho_stride, rec.rho_max = rho[i].ctypes.data, rs, maxima[2]
+
+    def run(self, lib, start: int, rows: list, qm, qc) -> None:
+        """Step runs ``start .. start + len(rows)``, recording into ``rows[b] = (states, e_y, steer)``."""
+        for b, arrays in enumerate(rows):
+            rec = self.recs[start + b]
+            rec.states, rec.e_y, rec.steer = (None if a is None else a.ctypes.data for a in arrays)
+        base = ctypes.addressof(self.recs) + start * ctypes.sizeof(kp.Run)
+        c0 = time.perf_counter()
+        rc = lib.lib.hil_kernel_run(base, len(rows), self.inputs.t.size, ctypes.byref(qm), ctypes.byref(qc),
+                                    self.designs.callback)
+        self.c_s += time.perf_counter() - c0
+        if rc:
+            if self.designs.error is not None:
+                raise self.designs.error
+            raise SimulationError(f"simulator kernel failed: {kp.ERRORS.get(rc, f'code {rc}')}")
