@@ -172,26 +172,27 @@ static inline double hist_dot(const hist *h, const double *b, int64_t n)
     return (s0 + s1) + (s2 + s3);
 }
 
-/* hil.model.DiscreteModel.step: out_j = sum_i x_i a[j][i] + u b_u[j] + rho b_rho[j]. */
-static inline void lti4_step(const hil_lti4 *m, double *x, double u, double rho)
+/* hil.model.DiscreteModel.step: out_j = sum_i x_i a[j][i] + u b_u[j] + rho b_rho[j], four states, rows of
+   `a` `stride` apart (4: the controller's model, HIL_NX_MAX: the plant without lag or disturbances). */
+static inline __attribute__((always_inline)) void step4(const double *a, const int64_t stride, const double *b_u,
+                                                        const double *b_rho, double *x, double u, double rho)
 {
-    const double *a = m->a;
-    double y0 = x[0] * a[0] + x[1] * a[1] + x[2] * a[2] + x[3] * a[3] + u * m->b_u[0] + rho * m->b_rho[0];
-    double y1 = x[0] * a[4] + x[1] * a[5] + x[2] * a[6] + x[3] * a[7] + u * m->b_u[1] + rho * m->b_rho[1];
-    double y2 = x[0] * a[8] + x[1] * a[9] + x[2] * a[10] + x[3] * a[11] + u * m->b_u[2] + rho * m->b_rho[2];
-    double y3 = x[0] * a[12] + x[1] * a[13] + x[2] * a[14] + x[3] * a[15] + u * m->b_u[3] + rho * m->b_rho[3];
-    x[0] = y0; x[1] = y1; x[2] = y2; x[3] = y3;
+    double y[4];
+    for (int j = 0; j < 4; j++) {
+        const double *r = a + stride * j;
+        y[j] = x[0] * r[0] + x[1] * r[1] + x[2] * r[2] + x[3] * r[3] + u * b_u[j] + rho * b_rho[j];
+    }
+    x[0] = y[0]; x[1] = y[1]; x[2] = y[2]; x[3] = y[3];
 }
 
-/* The plant of Eq. 5 without lag or disturbances (DiscretePlant.step = DiscreteModel.step), unrolled. */
+static inline void lti4_step(const hil_lti4 *m, double *x, double u, double rho)
+{
+    step4(m->a, 4, m->b_u, m->b_rho, x, u, rho);
+}
+
 static inline void plant4_step(const hil_plant *p, double *x, double u, double rho)
 {
-    const double *a = p->a;
-    double y0 = x[0] * a[0] + x[1] * a[1] + x[2] * a[2] + x[3] * a[3] + u * p->b_u[0] + rho * p->b_rho[0];
-    double y1 = x[0] * a[5] + x[1] * a[6] + x[2] * a[7] + x[3] * a[8] + u * p->b_u[1] + rho * p->b_rho[1];
-    double y2 = x[0] * a[10] + x[1] * a[11] + x[2] * a[12] + x[3] * a[13] + u * p->b_u[2] + rho * p->b_rho[2];
-    double y3 = x[0] * a[15] + x[1] * a[16] + x[2] * a[17] + x[3] * a[18] + u * p->b_u[3] + rho * p->b_rho[3];
-    x[0] = y0; x[1] = y1; x[2] = y2; x[3] = y3;
+    step4(p->a, HIL_NX_MAX, p->b_u, p->b_rho, x, u, rho);
 }
 
 /* hil.model.DiscretePlant.step: any state count (the lag's fifth state) and the disturbance rows. */
