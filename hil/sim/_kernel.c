@@ -14,7 +14,7 @@
  *   e_y[k], states[k] = x                                 what the caller asked to record
  *   y      = back_line(Qm(x[3] + noise[k]), back[k])      measurement through the bus
  *   rho_c  = rho[k] or back-delayed rho[k]                curvature the controller knows
- *   D_k    = back[k] + fwd[k - back[k] - 1]               round trip the plant echoes (estimator)
+ *   D_k    = CMD_AGE of the newest TRACKING_AUX received  loop delay the ECU observes (estimator)
  *   u      = controller(y, rho_c)                         (steer[k] = u)
  *   u_p    = fwd_line(Qc(u), fwd[k])                      command through the bus
  *   x      = A x + b_u u_p + b_rho rho[k] + B_w w[k]      the plant (DiscretePlant: own
@@ -35,7 +35,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define HIL_KERNEL_ABI 3
+#define HIL_KERNEL_ABI 4
 #define HIL_Q_MAX 8    /* largest Q-filter order */
 #define HIL_NX_MAX 5   /* plant states: Eq. 5's four, plus the applied angle of an actuator lag */
 #define HIL_W_MAX 3    /* disturbance inputs: steering offset, M_zd, F_y */
@@ -86,8 +86,9 @@ typedef struct {
     int64_t dq_order;
     double dq_tail[HIL_Q_MAX];
     int64_t curvature_delay_steps;
-    /* delay estimator (hil.control.delay_estimator.DelayEstimatorSpec), est_on = 0 for none */
-    int64_t est_on, est_window, est_every, est_min, est_max, est_hysteresis;
+    /* delay estimator (hil.control.delay_estimator.DelayEstimatorSpec), est_on = 0 for none; the plant
+       reports no CMD_AGE from est_age_none steps on (hil.can.enums.CMD_AGE_NONE) */
+    int64_t est_on, est_window, est_every, est_min, est_max, est_hysteresis, est_age_none;
 } hil_ctrl;
 
 /* What the bus does to a value: clip to [lo, hi], round((v - offset) / scale) * scale + offset. */
@@ -435,6 +436,26 @@ static int estimator_observe(const hil_ctrl *c, estimator *e, int64_t s)
     return 1;
 }
 
+/* What the ECU observes (hil.sim.closed_loop._observed_loop_delay): the ECU's command of step m names the
+   plant step of the e_y it used, echo(m) = max(m - b(m), 0); the plant reports at step n = k + 1, in
+   TRACKING_AUX.CMD_AGE, the loop delay of the command it applied over [k, k+1], m = k - f(k):
+   CMD_AGE = k - echo(m) (none before a first command or from CMD_AGE_NONE on); the ECU observes the
+   CMD_AGE of the newest TRACKING_AUX received (sent at k - aux(k)) once, when it is newer. -1: nothing new. */
+typedef struct { int64_t *echo, *age, observed; } echo_line;
+
+static inline int64_t observed_loop_delay(const hil_ctrl *c, echo_line *e, int64_t k, int64_t f_k, int64_t b_k,
+                                          int64_t aux_k)
+{
+    e->echo[k] = k - b_k > 0 ? k - b_k : 0;
+    int64_t m = k - f_k;
+    int64_t reported = m >= 0 ? k - e->echo[m] : -1;
+    e->age[k + 1] = reported < c->est_age_none ? reported : -1;
+    int64_t n_aux = k - aux_k;
+    if (n_aux <= e->observed || n_aux < 0) return -1;
+    e->observed = n_aux;
+    return e->age[n_aux];
+}
+
 /* LateralController.observe_loop_delay -> set_delay_steps(estimate), from this step's update on. */
 static int set_delay(const hil_run *r, hil_ctrl *c, ctrl_state *s, int64_t d, hil_design_fn design)
 {
@@ -457,7 +478,8 @@ typedef struct { ring fwd, back, rho; } bus_lines;
    branch-free loop per controller for the paper's case (plant = model, no quantizer, noise, measured
    curvature or estimator), and one general loop per controller. */
 static inline __attribute__((always_inline)) int run_loop(const hil_run *r, hil_ctrl *c, ctrl_state *s,
-                                                          estimator *est, bus_lines *lines, int64_t n_steps,
+                                                          estimator *est, echo_line *echo, bus_lines *lines,
+                                                          int64_t n_steps,
                                                           const hil_quant *qm, const hil_quant *qc,
                                                           hil_design_fn design, const int64_t kind, const int plain)
 {
@@ -479,8 +501,8 @@ static inline __attribute__((always_inline)) int run_loop(const hil_run *r, hil_
         if (!plain && r->measured_rho)
             rho_c = ring_push_read(&lines->rho, rho_k, r->rho_delay[k * r->rho_stride]);
         if (!plain && est) {
-            int64_t j = k - d_back - 1;
-            int64_t loop_delay = j >= 0 ? d_back + r->fwd[j * r->fwd_stride] : -1;
+            int64_t loop_delay = observed_loop_delay(c, echo, k, r->fwd[k * r->fwd_stride], d_back,
+                                                     r->rho_delay[k * r->rho_stride]);
             if (estimator_observe(c, est, loop_delay)) {
                 int rc = set_delay(r, c, s, est->estimate, design);
                 if (rc) return rc;
@@ -497,8 +519,8 @@ static inline __attribute__((always_inline)) int run_loop(const hil_run *r, hil_
 }
 
 #define HIL_LOOP(kind)                                                                              \
-    (plain ? run_loop(r, &c, &s, est, &lines, n_steps, qm, qc, design, kind, 1)                    \
-           : run_loop(r, &c, &s, est, &lines, n_steps, qm, qc, design, kind, 0))
+    (plain ? run_loop(r, &c, &s, est, &echo, &lines, n_steps, qm, qc, design, kind, 1)             \
+           : run_loop(r, &c, &s, est, &echo, &lines, n_steps, qm, qc, design, kind, 0))
 
 static int ring_alloc(ring *r, int64_t max_steps)
 {
@@ -535,6 +557,7 @@ static int run_one(const hil_run *r, int64_t n_steps, const hil_quant *qm, const
     s.first = 1;
     bus_lines lines = {{0}, {0}, {0}};
     estimator e = {0}, *est = c.est_on ? &e : NULL;
+    echo_line echo = {NULL, NULL, -1};
     int filtered = c.kind == HIL_FSP || c.kind == HIL_RCDOB;
     int ok = ring_alloc(&lines.fwd, r->fwd_max) && ring_alloc(&lines.back, r->back_max)
              && ring_alloc(&lines.rho, r->rho_max)
@@ -554,8 +577,11 @@ static int run_one(const hil_run *r, int64_t n_steps, const hil_quant *qm, const
     if (ok && est) {
         e.ring = malloc((size_t)c.est_window * sizeof(int64_t));
         e.count = calloc((size_t)(c.est_max + 1), sizeof(int64_t));
-        ok = e.ring && e.count;
+        echo.echo = calloc((size_t)(n_steps > 0 ? n_steps : 1), sizeof(int64_t));
+        echo.age = malloc((size_t)(n_steps + 1) * sizeof(int64_t));
+        ok = e.ring && e.count && echo.echo && echo.age;
         if (ok) for (int64_t i = 0; i < c.est_window; i++) e.ring[i] = -1;
+        if (ok) for (int64_t i = 0; i <= n_steps; i++) echo.age[i] = -1;
         e.estimate = c.delay_steps;
     }
     int rc = ok ? HIL_OK : HIL_ENOMEM;
@@ -579,6 +605,8 @@ static int run_one(const hil_run *r, int64_t n_steps, const hil_quant *qm, const
     free(s.rho_lines);
     free(e.ring);
     free(e.count);
+    free(echo.echo);
+    free(echo.age);
     return rc;
 }
 

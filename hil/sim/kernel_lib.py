@@ -37,7 +37,7 @@ log = logging.getLogger("hil.sim")
 
 SOURCE = Path(__file__).with_name("_kernel.c")
 #: The ABI this Python side speaks (``HIL_KERNEL_ABI`` in the C source).
-ABI = 3
+ABI = 4
 #: Flags of every build (setup.py passes the same): no FMA contraction, no reassociation.
 COMPILE_FLAGS = ("-O3", "-ffp-contract=off", "-fno-fast-math")
 #: ``hil_design_fn``: ``int64 design(run_id, delay_steps, double *weights, double *p_bar, int64 capacity)``.

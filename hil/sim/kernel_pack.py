@@ -23,6 +23,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from hil.can.enums import CMD_AGE_NONE
 from hil.errors import SimulationError
 from hil.quantize import UniformQuantizer
 from hil.sim.kernel_lib import DESIGN_FN
@@ -62,7 +63,7 @@ class Ctrl(ctypes.Structure):
                 ("p_capacity", _i), ("de_a2_t", _d * 4), ("de_b_z", _d * 2), ("de_c_g", _d * 2), ("de_e_1", _d),
                 ("de_e_0", _d), ("dq_order", _i), ("dq_tail", _d * Q_MAX), ("curvature_delay_steps", _i),
                 ("est_on", _i), ("est_window", _i), ("est_every", _i), ("est_min", _i), ("est_max", _i),
-                ("est_hysteresis", _i)]
+                ("est_hysteresis", _i), ("est_age_none", _i)]
 
 
 class Quant(ctypes.Structure):
@@ -138,6 +139,7 @@ def _pack_delay(c: Ctrl, ctrl, row: int, delay_steps: int) -> None:
         c.est_on = 1
         c.est_window, c.est_every, c.est_min = s.window_steps, s.update_every_steps, s.min_samples
         c.est_max, c.est_hysteresis = s.max_steps, s.hysteresis_steps
+        c.est_age_none = CMD_AGE_NONE  # the plant's "no age" code: no sample from there on
         if int(np.ravel(est.initial)[row]) != c.delay_steps:
             raise SimulationError("delay estimator and controller disagree on the initial delay")
 
