@@ -384,6 +384,17 @@ def test_engine_kernel_refuses_what_it_cannot_run_and_auto_falls_back():
         simulate(runs, engine="gpu")
 
 
+def test_a_quantized_run_is_the_rigs_lockstep_anchor_and_auto_steps_the_objects_for_it():
+    # The DBC's quantizers make the loop discontinuous: a 1e-15 difference that flips one quantum of
+    # DELTA_F (1e-5 rad) can grow, so only the rig's own objects reproduce a lockstep run bit for bit.
+    runs = [RunSpec(SLC, "fsp_pid", 0.02, 0.0, estimate_delay=True), RunSpec(SLC, "cdob_pid", 0.1)]
+    kw = dict(settle_s=SETTLE_S, measurement_quantizer=DBC_E_Y, command_quantizer=DBC_DELTA_F)
+    auto, objects = simulate(runs, **kw), simulate(runs, engine="objects", **kw)
+    assert auto.engine == "objects"
+    np.testing.assert_array_equal(auto.states, objects.states)
+    assert simulate(runs, engine="kernel", **kw).engine == "kernel"  # still there when asked for
+
+
 def test_a_delay_model_beyond_its_own_max_steps_is_refused():
     bad = StepArray(np.array([[0, 5, 9]]))
     bad_max = type("Bad", (StepArray,), {"max_steps": property(lambda self: 3)})(bad.steps)

@@ -281,7 +281,8 @@ def simulate(
         50 chunks of runs).
     engine
         ``"auto"`` (default): the compiled kernel (:mod:`hil.sim.kernel`, equal to
-        the objects to 1e-12) where it covers the request, else the objects;
+        the objects to rounding) where it covers the request, else the objects -- and the
+        objects for a quantized run (the rig's lockstep anchor: bit for bit);
         ``"kernel"``: the kernel or a :class:`SimulationError`; ``"objects"``: step the objects.
     controller_start_step
         Step at which the controllers are first stepped (before it the commands are 0): a

@@ -28,8 +28,10 @@ default, as the objects), only ``e_y`` and the command, or only the metrics
 
 :func:`dispatch` is the hook :func:`~hil.sim.closed_loop.simulate` calls: it
 returns ``None`` when the kernel cannot run the request (no compiled kernel, a
-controller without a kernel step, an opaque quantizer function), and
-``simulate`` then steps the objects.
+controller without a kernel step, an opaque quantizer function) or, for
+``engine="auto"``, when the run is quantized like the bus (the rig's lockstep
+anchor, which only the rig's own objects reproduce bit for bit); ``simulate``
+then steps the objects.
 """
 
 from __future__ import annotations
@@ -88,7 +90,13 @@ def dispatch(engine: str, runs: Sequence, **kw):
         raise SimulationError(f"unknown simulator engine {engine!r}; choose one of {', '.join(ENGINES)}")
     if engine == "objects":
         return None
-    why = unsupported_reason(runs, kw.get("measurement_quantizer"), kw.get("command_quantizer"))
+    quantizers = (kw.get("measurement_quantizer"), kw.get("command_quantizer"))
+    if engine == "auto" and any(q is not None for q in quantizers):
+        # A quantized run is the rig's lockstep anchor (hil.sim.scenario_run, hil.logs.offline): only the
+        # objects the rig runs reproduce it bit for bit. The bus's quantizers make the loop discontinuous,
+        # and a 1e-15 difference that flips one quantum can grow without bound (docs/sweep.md).
+        return None
+    why = unsupported_reason(runs, *quantizers)
     if why is None and load_kernel() is None:
         why = f"compiled simulator kernel unavailable ({kernel_unavailable_reason()})"
     if why is not None:
