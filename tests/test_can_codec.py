@@ -250,3 +250,44 @@ def test_the_applied_command_sentinels_are_the_dbcs(db):
     aux = db.get_message_by_name("TRACKING_AUX")
     assert aux.get_signal_by_name("CMD_AGE").maximum == CMD_AGE_NONE
     assert aux.get_signal_by_name("CMD_SEQ").maximum + 1 == CMD_SEQ_MODULO
+
+
+def test_one_checked_pass_packs_what_cantools_strict_two_pass_packing_does(db):
+    # encode_payload checks ranges itself and packs once, writing the CRC into its byte (Profile 1:
+    # one whole unsigned byte, so the byte is the raw value). Claim: byte for byte what cantools'
+    # own strict packing gives (CRC over the payload with CRC = 0, then packed as a signal), and
+    # refused exactly where cantools' strict check refuses -- at and just past the range edges too.
+    import cantools
+
+    def reference(msg, values, counter):
+        v = dict(values)
+        layout = e2e_layout(msg)
+        v[COUNTER_SIGNAL], v[CRC_SIGNAL] = counter, 0
+        v[CRC_SIGNAL] = layout.crc(bytes(msg.encode(v, strict=True)))
+        return bytes(msg.encode(v, strict=True))
+
+    rng = random.Random(7)
+    for msg in db.messages:
+        free = [s for s in msg.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
+        for _ in range(400):
+            values = {}
+            for s in free:
+                bit, r = abs(s.scale), rng.random()
+                if s.choices and r < 0.25:
+                    values[s.name] = str(rng.choice(list(s.choices.values())))
+                elif r < 0.4:
+                    values[s.name] = s.minimum - bit * rng.choice([1e-7, 1e-3, 1.0])
+                elif r < 0.55:
+                    values[s.name] = s.maximum + bit * rng.choice([1e-7, 1e-3, 1.0])
+                else:
+                    values[s.name] = rng.uniform(s.minimum, s.maximum)
+            counter = rng.randrange(e2e.COUNTER_MODULO)
+            try:
+                want = reference(msg, values, counter)
+            except cantools.database.errors.EncodeError:
+                want = None
+            if want is None:
+                with pytest.raises(DbcError):
+                    encode_payload(msg, values, counter)
+            else:
+                assert encode_payload(msg, values, counter) == want, (msg.name, values)

@@ -3,7 +3,14 @@
 All bit packing goes through cantools. The only byte-level work here is the
 E2E Profile 1 CRC (:mod:`hil.can.e2e`), computed over the payload cantools
 packed with the CRC signal set to zero (Profile 1 excludes the CRC byte, so
-its content does not matter); the CRC value is then packed by cantools too.
+its content does not matter) and written into that byte (Profile 1's CRC is
+one whole unsigned byte, scale 1, so the byte *is* the signal's raw value:
+what a second cantools pass would pack). The range check is done once here
+(:func:`_prepare`, cantools' rule: the DBC range widened by 1e-6 of a bit,
+raw values named in the value table exempt), so cantools packs without its
+own checks -- one pass instead of two checked ones, a quarter of the cost
+(the nodes encode every frame of every step; under the qemu guest that was
+most of a 10 Hz period).
 
 One DBC file: ``hil/data/hil.dbc`` is the file (package data, so an
 installed package finds it) and ``dbc/hil.dbc`` in the repository is a
@@ -13,6 +20,7 @@ symbolic link to it.
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -188,38 +196,86 @@ def quantization_step(message: Message, signal_name: str) -> float:
     return abs(float(message.get_signal_by_name(signal_name).scale))
 
 
-def _prepare(message: Message, signals: Mapping[str, Any], clip: bool) -> dict[str, Any]:
-    expected = {s.name for s in message.signals} - {CRC_SIGNAL, COUNTER_SIGNAL}
-    given = set(signals)
-    if given != expected:
+@dataclass(frozen=True)
+class _SignalRule:
+    """How one signal's value is checked before packing (from the DBC, once per message)."""
+
+    name: str
+    lo: float | None
+    hi: float | None
+    tol: float
+    choice_names: frozenset
+    signal: Any
+
+
+@dataclass(frozen=True)
+class _EncodePlan:
+    """What encoding a message needs, derived from the DBC once (:func:`_plan`)."""
+
+    rules: tuple
+    expected: frozenset
+    layout: E2ELayout | None
+
+
+_PLANS: "weakref.WeakKeyDictionary[Message, _EncodePlan]" = weakref.WeakKeyDictionary()
+
+
+def _plan(message: Message) -> _EncodePlan:
+    plan = _PLANS.get(message)
+    if plan is None:
+        managed = {CRC_SIGNAL, COUNTER_SIGNAL}
+        rules = tuple(
+            _SignalRule(sig.name, None if sig.minimum is None else float(sig.minimum),
+                        None if sig.maximum is None else float(sig.maximum), abs(float(sig.scale)) * 1e-6,
+                        frozenset(str(v) for v in sig.choices.values()) if sig.choices else frozenset(), sig)
+            for sig in message.signals if sig.name not in managed)
+        plan = _EncodePlan(rules, frozenset(r.name for r in rules), e2e_layout(message))
+        _PLANS[message] = plan
+    return plan
+
+
+def _out_of_range(message: Message, rule: _SignalRule, value: float) -> bool:
+    # cantools' strict rule: outside [min, max] widened by 1e-6 of a bit, unless the raw value is a named choice
+    if (rule.lo is None or value >= rule.lo - rule.tol) and (rule.hi is None or value <= rule.hi + rule.tol):
+        return False
+    choices = rule.signal.conversion.choices
+    return not (choices and rule.signal.conversion.numeric_scaled_to_raw(value) in choices)
+
+
+def _prepare(message: Message, signals: Mapping[str, Any], clip: bool, plan: _EncodePlan | None = None
+             ) -> dict[str, Any]:
+    plan = _plan(message) if plan is None else plan
+    if len(signals) != len(plan.expected) or not plan.expected.issuperset(signals):
+        given = set(signals)
         parts = []
-        if expected - given:
-            parts.append(f"missing {sorted(expected - given)}")
-        if given - expected:
-            parts.append(f"unknown or E2E-managed {sorted(given - expected)}")
+        if plan.expected - given:
+            parts.append(f"missing {sorted(plan.expected - given)}")
+        if given - plan.expected:
+            parts.append(f"unknown or E2E-managed {sorted(given - plan.expected)}")
         raise DbcError(f"message {message.name}: " + ", ".join(parts))
     values: dict[str, Any] = {}
-    for sig in message.signals:
-        if sig.name not in expected:
-            continue
-        value = signals[sig.name]
+    for rule in plan.rules:
+        value = signals[rule.name]
         if isinstance(value, str):
-            if not sig.choices or value not in {str(v) for v in sig.choices.values()}:
-                raise DbcError(f"message {message.name}: signal {sig.name} has no value named {value!r}")
-            values[sig.name] = value
+            if value not in rule.choice_names:
+                raise DbcError(f"message {message.name}: signal {rule.name} has no value named {value!r}")
+            values[rule.name] = value
             continue
         try:
             value = float(value)
         except (TypeError, ValueError) as exc:
-            raise DbcError(f"message {message.name}: signal {sig.name} value {value!r} is not a number") from exc
+            raise DbcError(f"message {message.name}: signal {rule.name} value {value!r} is not a number") from exc
         if not math.isfinite(value):
-            raise DbcError(f"message {message.name}: signal {sig.name} value {value!r} is not finite")
+            raise DbcError(f"message {message.name}: signal {rule.name} value {value!r} is not finite")
         if clip:
-            if sig.minimum is not None:
-                value = max(value, float(sig.minimum))
-            if sig.maximum is not None:
-                value = min(value, float(sig.maximum))
-        values[sig.name] = value
+            if rule.lo is not None:
+                value = max(value, rule.lo)
+            if rule.hi is not None:
+                value = min(value, rule.hi)
+        elif _out_of_range(message, rule, value):
+            raise DbcError(f"cannot encode {message.name}: signal {rule.name} value {value} outside "
+                           f"[{rule.lo}, {rule.hi}]")
+        values[rule.name] = value
     return values
 
 
@@ -251,18 +307,19 @@ def encode_payload(
         On a missing or unknown signal, a non-finite value, a value outside
         the DBC range (without ``clip``) or a counter outside 0..14.
     """
-    values = _prepare(message, signals, clip)
-    layout = e2e_layout(message)
+    plan = _plan(message)
+    values = _prepare(message, signals, clip, plan)
+    layout = plan.layout
     try:
         if layout is None:
-            return bytes(message.encode(values, strict=True))
+            return bytes(message.encode(values, strict=False))
         if not 0 <= int(counter) <= e2e.COUNTER_MAX or int(counter) != counter:
             raise DbcError(f"message {message.name}: alive counter {counter!r} outside 0..{e2e.COUNTER_MAX}")
         values[COUNTER_SIGNAL] = int(counter)
         values[CRC_SIGNAL] = 0
-        unprotected = bytes(message.encode(values, strict=True))
-        values[CRC_SIGNAL] = layout.crc(unprotected)
-        return bytes(message.encode(values, strict=True))
+        data = bytearray(message.encode(values, strict=False))
+        data[layout.crc_offset_bits // 8] = layout.crc(bytes(data))
+        return bytes(data)
     except cantools.database.errors.EncodeError as exc:
         raise DbcError(f"cannot encode {message.name}: {exc}") from exc
 
