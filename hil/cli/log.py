@@ -49,7 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fsync", action="store_true", help="fsync on every flush (survives a machine crash)")
     p.add_argument("--max-backlog", type=int, default=None, metavar="FRAMES",
                    help="frames that may wait to be written before new ones are dropped and counted "
-                        "(default 20000, about 3 s of the rig)")
+                        "(default 200000, about 30 s of the rig)")
     p.add_argument("--rt", action=argparse.BooleanOptionalAction, default=True,
                    help="SCHED_FIFO at --priority where permitted (a warning where not; default on)")
     p.add_argument("--priority", type=int, default=60, metavar="P",

@@ -36,9 +36,13 @@ __all__ = ["FrameLogger", "DEFAULT_MAX_BACKLOG", "PRIORITY_MESSAGES"]
 
 logger = logging.getLogger(__name__)
 
-#: Frames that may wait to be written before new ones are dropped (about 3 s of the rig's
-#: ~6,700 frames/s over both segments, and ~10 MB; a 0.5 s stall of this VM needs ~3,400).
-DEFAULT_MAX_BACKLOG = 20_000
+#: Frames that may wait to be written before new ones are dropped: about 30 s of the rig's
+#: ~6,700 frames/s over both segments, ~60 MB while full (289 bytes per queued frame, measured).
+#: The queue is empty in steady state (the writer keeps up at 30 % of a core); it only holds a
+#: stall of the writer -- a disk that stops taking writes for seconds on a shared machine, the
+#: logger starved below the rig's real-time nodes. 3 s (the first default) was not enough: one
+#: CI run on a loaded shared VM dropped 2,977 frames of a 3.7 s run.
+DEFAULT_MAX_BACKLOG = 200_000
 #: Messages kept beyond ``max_backlog`` (up to ``PRIORITY_HEADROOM`` more) when the queue is full.
 PRIORITY_MESSAGES = ("RIG_CONTROL", "RIG_SYNC", "ECU_STATUS", "PLANT_STATUS", "GATEWAY_STATUS", "LOGGER_STATUS")
 
