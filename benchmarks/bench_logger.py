@@ -72,7 +72,8 @@ def make_frames(n: int, t0: float = 1.7e9) -> list[can.Message]:
     enc = E2EEncoder(load_dbc())
     kinds = [
         ("TRACKING_STATE", lambda i: {"E_Y": 1e-4 * (i % 1000), "DPSI_P": 1e-4 * (i % 300), "STEP": i % 65536}),
-        ("TRACKING_AUX", lambda i: {"RHO_REF": 1e-5 * (i % 500), "V": 10.0, "STEP": i % 65536}),
+        ("TRACKING_AUX", lambda i: {"RHO_REF": 1e-5 * (i % 500), "CMD_SEQ": i % 128, "CMD_AGE": 100,
+                                    "STEP": i % 65536}),
         ("STEERING_CMD", lambda i: {"MODE": 2, "DELTA_F": 1e-5 * (i % 2000), "DELTA_F_RATE": 0.0, "STEP": i % 65536}),
         ("VEHICLE_STATE", lambda i: {"BETA": 0.001, "R": 0.01, "PSI": 0.5}),
     ]

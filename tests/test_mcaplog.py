@@ -30,6 +30,7 @@ from hil.can.codec import E2EEncoder, e2e_layout, load_dbc
 from hil.can.embedded import EmbeddedBus, EmbeddedBusServer
 from hil.cli.log import parse_buses
 from hil.errors import ConfigError, LogError
+from hil.mcaplog import foxglove as F
 from hil.mcaplog import layout as L
 from hil.mcaplog.reader import read_run
 from hil.mcaplog.timing import TimingBatch, TimingReceiver, TimingSink
@@ -133,7 +134,8 @@ def test_two_virtual_buses_channels_counts_and_order_exact(two_segment_log):
     with read_run(path) as log:
         assert log.complete and log.problems == []
         expected = {L.raw_topic(s) for s in sent} | {L.decoded_topic(s, m.name) for s in sent for m in DB.messages}
-        assert {c.topic for c in log.channels.values()} == expected | {L.STATUS_TOPIC}  # the logger's status (v2)
+        # the logger's status (v2), the foxglove scene from the plant segment (v3)
+        assert {c.topic for c in log.channels.values()} == expected | {L.STATUS_TOPIC} | set(F.TOPICS)
         assert log.frame_counts() == {s: len(m) for s, m in sent.items()}
         for seg, msgs in sent.items():
             got = list(log.frame_records(seg, order="file"))
@@ -225,8 +227,9 @@ def test_every_schema_is_valid_json_schema_and_every_record_validates(tmp_path):
         assert channel.message_encoding == L.MESSAGE_ENCODING
         validators[schema.id].validate(json.loads(message.data))
         n += 1
-    # raw + decoded, FD and error raw only, 1 timing batch, 1 logger status (at finish)
-    assert n == len(db.messages) * 30 * 2 + 2 + 1 + 1
+    # raw + decoded, FD and error raw only, 1 timing batch, 1 logger status (at finish); the only segment's
+    # VEHICLE_POSE frames as /tf and /vehicle/pose, and the vehicle entity (no scenario: no path)
+    assert n == len(db.messages) * 30 * 2 + 2 + 1 + 1 + 30 * 2 + 1
 
 
 FLOAT_DBC = """VERSION ""

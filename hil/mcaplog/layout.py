@@ -17,6 +17,10 @@ Topics
     The logger's own status at every flush: frames logged and dropped so far
     (schema ``hil.LoggerStatus``), so that a file cut short by a crash still
     says what the logger had to drop.
+``/tf``, ``/vehicle/pose``, ``/scene/path``, ``/scene/vehicle``
+    Foxglove's own types (``foxglove.FrameTransform``, ``PoseInFrame``,
+    ``SceneUpdate``, with Foxglove's JSON Schemas): the vehicle and the
+    reference path for Foxglove's 3D panel (:mod:`hil.mcaplog.foxglove`).
 
 ``<segment>`` is the logical segment name given to the logger (``ecu``,
 ``plant``), not the bus channel (``vcan0``), so that the topics of a run do
@@ -71,7 +75,9 @@ __all__ = [
 #: Version of this layout, stored in the ``hil.run`` metadata (``layout_version``).
 #: 2: the ``/hil/logger`` status topic, ``dropped.*``/``status`` in ``hil.summary``, and
 #: ``RIG_CONTROL`` with ``FRESHNESS``/``MAC`` instead of ``SCENARIO_ID``/``RUN_ID`` (its decoded schema).
-LAYOUT_VERSION = 2
+#: 3: the ``foxglove.*`` scene channels ``/tf``, ``/vehicle/pose``, ``/scene/path``, ``/scene/vehicle``
+#: (:mod:`hil.mcaplog.foxglove`).
+LAYOUT_VERSION = 3
 #: MCAP message encoding of every channel.
 MESSAGE_ENCODING = "json"
 #: MCAP schema encoding of every schema.

@@ -91,6 +91,9 @@ class McapWriter:
             self._cname = ""
         self._pos = 0
         self._schemas: list[bytes] = []  # summary copies of the records
+        #: The Schema and Channel records written, by id (the live feed announces them, :mod:`hil.mcaplog.live`).
+        self.schema_records: dict[int, bytes] = {}
+        self.channel_records: dict[int, bytes] = {}
         self._channels: list[bytes] = []
         self._chunk_indexes: list[bytes] = []
         self._attachment_indexes: list[bytes] = []
@@ -138,6 +141,7 @@ class McapWriter:
         rec = _record(_OP_SCHEMA, struct.pack("<H", sid) + _s(name) + _s(encoding)
                       + struct.pack("<I", len(data)) + bytes(data))
         self._schemas.append(rec)
+        self.schema_records[sid] = rec
         self._write(rec)
         return sid
 
@@ -149,6 +153,7 @@ class McapWriter:
         rec = _record(_OP_CHANNEL, struct.pack("<HH", cid, schema_id) + _s(topic) + _s(message_encoding)
                       + _map(metadata or {}))
         self._channels.append(rec)
+        self.channel_records[cid] = rec
         self._write(rec)
         self._counts[cid] = 0
         return cid

@@ -195,6 +195,7 @@ class FrameLogger:
             if drained:
                 waiter.wait(self.TICK_S)
             drained = self._write_queued(time.monotonic() + self.POLL_S)
+            self.writer.live_flush()  # one datagram a tick to hil live, if it runs
             self._poll_timing()
             self._update_stats()
             # A frame waited at most a tick plus a writing pass in the queue: flush that much earlier.

@@ -170,7 +170,7 @@ class LogStats:
 class _Decoded:
     """One DBC message on one segment: its channel, sequence and counter reference."""
 
-    __slots__ = ("message", "length", "layout", "encoder", "channel_id", "seq", "last_counter")
+    __slots__ = ("message", "length", "layout", "encoder", "channel_id", "seq", "last_counter", "scene")
 
     def __init__(self, message, layout, encoder, channel_id: int) -> None:
         self.message = message
@@ -180,6 +180,8 @@ class _Decoded:
         self.channel_id = channel_id
         self.seq = 0
         self.last_counter: int | None = None
+        #: ``(log_ns, values)`` hook of the foxglove scene (VEHICLE_POSE/VEHICLE_STATE of its segment), else None.
+        self.scene = None
 
 
 class _Segment:
@@ -230,6 +232,11 @@ class RunLogWriter:
         Also ``fsync`` on every flush.
     clock : callable
         Monotonic time source [s] for the flush interval (injected for tests).
+    scene : bool
+        Also write the ``foxglove.*`` channels (:mod:`hil.mcaplog.foxglove`: vehicle pose and reference path)
+        from the frames of the ``plant`` segment (or of the only segment).
+    live : hil.mcaplog.live.LiveFeed, optional
+        Mirror every message but the raw frames to ``hil live`` (:mod:`hil.mcaplog.live`).
 
     Raises
     ------
@@ -245,7 +252,8 @@ class RunLogWriter:
                  segments: Mapping[str, str | None] | Sequence[str], chunk_size: int = 1 << 20,
                  compression: str = "zstd", flush_interval_s: float = 1.0,
                  scenario: str | os.PathLike | None = None, run_info: Mapping[str, str] | None = None,
-                 fsync: bool = False, clock: Callable[[], float] = time.monotonic) -> None:
+                 fsync: bool = False, clock: Callable[[], float] = time.monotonic, scene: bool = True,
+                 live=None) -> None:
         if compression not in COMPRESSIONS:
             raise ConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
         if not (isinstance(chunk_size, int) and chunk_size >= 1):
@@ -284,6 +292,8 @@ class RunLogWriter:
             raise LogError(f"cannot create {self.path}: {exc.strerror or exc}") from exc
         self._mcap = McapWriter(self._fh, chunk_size=chunk_size, compression=compression,
                                 library=f"hil {hil.__version__}")
+        self._live = live
+        self._add = self._mcap.add_message  # every message goes through this (and to the live feed, if any)
         start_ns = time.time_ns()
         info = {
             "layout_version": str(L.LAYOUT_VERSION),
@@ -330,6 +340,12 @@ class RunLogWriter:
         status_schema = self._mcap.register_schema(L.STATUS_SCHEMA_NAME, L.SCHEMA_ENCODING,
                                                    L.schema_bytes(L.status_schema()))
         self._status_id = self._mcap.register_channel(L.STATUS_TOPIC, L.MESSAGE_ENCODING, status_schema, {})
+        self._raw_ids = frozenset(s.raw_id for s in self._segments.values())
+        if live is not None:
+            self._add = self._feeding_add(live)
+            self._define_live()
+        #: The foxglove scene channels (None: not written), :mod:`hil.mcaplog.foxglove`.
+        self.scene = self._open_scene(start_ns, scen_bytes, scenario) if scene else None
         self._status_seq = 0
         self._frame_enc = L.FrameEncoder()
         self._timing_schema: int | None = None
@@ -368,7 +384,7 @@ class RunLogWriter:
         if not ts or ts <= 0:
             ts = time.time()
         log_ns = round(ts * 1e9)
-        add = self._mcap.add_message
+        add = self._add
         add(seg.raw_id, log_ns, self._frame_enc.encode(msg, ts, seg.channel if msg.channel is None else msg.channel),
             log_ns, seg.seq & 0xFFFFFFFF)
         seg.seq += 1
@@ -405,6 +421,8 @@ class RunLogWriter:
                     dec.last_counter = ctr
             add(dec.channel_id, log_ns, dec.encoder.encode(ts, values, crc_ok, cd), log_ns, dec.seq & 0xFFFFFFFF)
             dec.seq += 1
+            if dec.scene is not None:
+                dec.scene(log_ns, values)
         finally:
             if self._clock() - self._last_flush >= self.flush_interval_s:
                 self.flush()
@@ -438,6 +456,7 @@ class RunLogWriter:
             cid = self._mcap.register_channel(L.timing_topic(node), L.MESSAGE_ENCODING, self._timing_schema,
                                               {"node": node})
             ch = self._timing[node] = [cid, 0]
+            self._define_live()
         n = 0
         for rec in records:
             if isinstance(rec, Mapping):
@@ -448,7 +467,7 @@ class RunLogWriter:
             d = rec.to_dict()
             d["node"] = node
             data = L.schema_bytes(d)
-            self._mcap.add_message(ch[0], rec.t_ns, data, rec.t_ns, ch[1] & 0xFFFFFFFF)
+            self._add(ch[0], rec.t_ns, data, rec.t_ns, ch[1] & 0xFFFFFFFF)
             ch[1] += 1
             n += 1
         self.stats.timing_batches += n
@@ -483,6 +502,9 @@ class RunLogWriter:
         self.stats.flushes += 1
         self._write_status()
         self._mcap.flush()
+        if self._live is not None:
+            self._live.announce()
+            self._live.flush()
         if self.fsync:
             os.fsync(self._fh.fileno())
         self._last_flush = self._clock()
@@ -496,7 +518,7 @@ class RunLogWriter:
         data = json.dumps({"timestamp": t_ns / 1e9, "status": st.status, "frames": st.frames, "dropped": st.dropped,
                            "backlog": st.backlog, "max_backlog": st.max_backlog, "flushes": st.flushes},
                           separators=(",", ":")).encode()
-        self._mcap.add_message(self._status_id, t_ns, data, t_ns, self._status_seq & 0xFFFFFFFF)
+        self._add(self._status_id, t_ns, data, t_ns, self._status_seq & 0xFFFFFFFF)
         self._status_seq += 1
 
     def finish(self, stop_reason: str = "finished") -> LogStats:
@@ -519,9 +541,58 @@ class RunLogWriter:
         self.stats.bytes = self._mcap.tell
         self._fh.close()
         self._finished = True
+        if self._live is not None:
+            self._live.end()
         self.frames_flushed += self._frames_pending
         self._frames_pending = 0
         return self.stats
+
+    # ------------------------------------------------------------------ foxglove scene, live feed
+    def _open_scene(self, start_ns: int, scen_bytes: bytes | None, scenario):
+        """The foxglove channels on the ``plant`` segment (or the only one), hooked to its pose frames; or None."""
+        from hil.mcaplog import foxglove as F
+
+        seg = "plant" if "plant" in self._segments else (next(iter(self._segments)) if len(self._segments) == 1
+                                                         else None)
+        if seg is None:
+            return None
+        pose = self._segments[seg].decoded.get(_dbc_key(self.db, "VEHICLE_POSE"))
+        if pose is None or not {"X", "Y"} <= set(pose.encoder.names):
+            return None
+        path_xy, shape = _scene_source(scen_bytes, scenario)
+        sc = F.SceneChannels(self._mcap.register_schema, self._mcap.register_channel, self._add, t_ns=start_ns,
+                             path_xy=path_xy, shape=shape, schema_encoding=L.SCHEMA_ENCODING,
+                             message_encoding=L.MESSAGE_ENCODING)
+        pose.scene = sc.on_pose
+        state = self._segments[seg].decoded.get(_dbc_key(self.db, "VEHICLE_STATE"))
+        if state is not None and "PSI" in state.encoder.names:
+            state.scene = sc.on_state
+        self._define_live()
+        return sc
+
+    def _feeding_add(self, feed):
+        """``add_message`` that also queues every message but the raw frames on the live feed."""
+        mcap_add, feed_add, raw = self._mcap.add_message, feed.add, self._raw_ids
+
+        def add(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
+            mcap_add(channel_id, log_time, data, publish_time, sequence)
+            if channel_id not in raw:
+                feed_add(channel_id, log_time, data, sequence)
+
+        return add
+
+    def _define_live(self) -> None:
+        """Announce the log's schemas and channels (all but the raw frames) on the live feed."""
+        if self._live is None:
+            return
+        m = self._mcap
+        chans = [rec for cid, rec in m.channel_records.items() if cid not in self._raw_ids]
+        self._live.define(list(m.schema_records.values()) + chans)
+
+    def live_flush(self) -> None:
+        """Send what is queued on the live feed (the ``FrameLogger`` calls it every tick)."""
+        if self._live is not None:
+            self._live.flush()
 
     @property
     def finished(self) -> bool:
@@ -533,6 +604,33 @@ class RunLogWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.finish("exception" if exc_type is not None else "finished")
+
+
+def _dbc_key(db: Database, name: str) -> tuple[int, bool] | None:
+    try:
+        m = db.get_message_by_name(name)
+    except KeyError:
+        return None
+    return m.frame_id, bool(m.is_extended_frame)
+
+
+def _scene_source(data: bytes | None, scenario):
+    """``(path points or None, VehicleShape)`` for the foxglove scene, from the attached scenario."""
+    from hil.mcaplog import foxglove as F
+
+    if data is None:
+        return None, F.VehicleShape()
+    import tomllib
+
+    from hil.errors import HilError
+    from hil.scenario import parse_scenario
+
+    try:
+        sc = parse_scenario(tomllib.loads(data.decode()), source=str(scenario))
+        return F.path_points(sc.build_path()), F.VehicleShape.from_scenario(sc)
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError, HilError, ValueError) as exc:
+        logger.warning("no reference path in the foxglove scene: %s", str(exc).splitlines()[0] if str(exc) else exc)
+        return None, F.VehicleShape()
 
 
 def _scenario_name(data: bytes, default: str) -> str:
