@@ -56,6 +56,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="SCHED_FIFO priority with --rt (default 60: below the nodes' 80-85 and the broker's 70)")
     p.add_argument("--stats-out", type=Path, default=None, metavar="FILE",
                    help="write the logger's counters (status, frames and drops per segment, backlog) as JSON")
+    p.add_argument("--live-to", default=None, metavar="ADDRESS",
+                   help="also send every message but the raw frames to hil live at ADDRESS (its ready line's "
+                        "feed=...; datagrams, never blocking; see hil live)")
+    p.add_argument("--no-scene", action="store_true",
+                   help="do not write the foxglove.* scene channels (vehicle pose, reference path)")
     p.add_argument("--metadata", action="append", metavar="NAME=FILE.json", default=[],
                    help="add a metadata record NAME from a JSON object file (values as strings; repeatable), "
                         "e.g. hil.host_probe=host_probe.json as hil run does")
@@ -134,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
     buses = {}
     timing = None
     writer = None
+    live = None
     try:
         for seg, spec in specs.items():
             try:
@@ -144,10 +150,15 @@ def run(args: argparse.Namespace) -> int:
             timing = TimingReceiver(args.timing)
         if args.out.parent and not args.out.parent.exists():
             args.out.parent.mkdir(parents=True, exist_ok=True)
+        if args.live_to:
+            from hil.mcaplog.live import LiveFeed
+
+            live = LiveFeed(args.live_to)
         writer = RunLogWriter(args.out, dbc=args.dbc, segments=specs, chunk_size=args.chunk_size,
                               compression=args.compression, flush_interval_s=args.flush_interval,
-                              scenario=args.scenario, fsync=args.fsync,
-                              run_info={"timing_address": timing.address if timing else ""})
+                              scenario=args.scenario, fsync=args.fsync, scene=not args.no_scene, live=live,
+                              run_info={"timing_address": timing.address if timing else "",
+                                        "live_feed": args.live_to or ""})
         for name, data in metadata.items():
             writer.add_metadata(name, data)
 
@@ -165,13 +176,19 @@ def run(args: argparse.Namespace) -> int:
             writer.finish("error")
         if timing is not None:
             timing.close()
+        if live is not None:
+            live.close()
         for bus in buses.values():
             try:
                 bus.shutdown()
             except Exception:  # noqa: BLE001 - closing is best effort at exit
                 pass
     if args.stats_out is not None:
-        write_stats(args.stats_out, stats.to_dict())
+        write_stats(args.stats_out, dict(stats.to_dict(), **({"live": live.stats()} if live is not None else {})))
+    if live is not None:
+        ls = live.stats()
+        print(f"hil log: live feed: {ls['messages_sent']} messages in {ls['datagrams_sent']} datagrams, "
+              f"{ls['messages_dropped']} not sent ({ls['send_errors']} send errors)", file=sys.stderr, flush=True)
     try:
         print(f"hil log: {stats.summary_line(args.out)}", flush=True)
     except BrokenPipeError:

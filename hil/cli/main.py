@@ -17,8 +17,8 @@ from hil import __version__
 from hil.errors import HilError
 
 #: Subcommand modules under ``hil.cli``, in the order ``hil --help`` lists them.
-COMMANDS: tuple[str, ...] = ("sim", "sweep", "design", "run", "plant", "ecu", "gateway", "log", "decode", "export", "replay",
-                             "doctor", "report", "check", "resim", "recover")
+COMMANDS: tuple[str, ...] = ("sim", "sweep", "design", "run", "plant", "ecu", "gateway", "log", "live", "decode", "export",
+                             "replay", "doctor", "report", "check", "resim", "recover")
 
 
 def build_parser() -> argparse.ArgumentParser:

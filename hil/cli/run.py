@@ -44,6 +44,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cpu", action="append", default=[], metavar="NODE=N",
                    help="pin a process (plant, ecu, gateway, broker) to CPU N (repeatable; default no pinning)")
     p.add_argument("--no-progress", action="store_true", help="no progress display")
+    p.add_argument("--live", nargs="?", const="127.0.0.1:8765", default=None, metavar="ADDR",
+                   help="serve the run while it runs to Foxglove over WebSocket at ADDR, loopback only (default "
+                        "127.0.0.1:8765; hil live, needs foxglove-sdk: pip install 'hil[live]'); the log and the "
+                        "real-time loops never wait for it (docs/mcap.md)")
     p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S",
                    help="how long each process may take to start and print its ready line (default 60; "
                         "raise it where start-up is slow, e.g. in rig/vm's emulated guest)")
@@ -68,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     options = RunOptions(scenario_file=args.scenario, out_dir=args.out, name=args.name, clock=args.clock,
                          bus=args.bus, rt=args.rt, duration_s=args.duration, plots=not args.no_plots,
                          probe_s=args.probe_s, cpus=parse_cpus(args.cpu), progress=not args.no_progress,
-                         ready_timeout_s=args.ready_timeout)
+                         ready_timeout_s=args.ready_timeout, live=args.live)
     outcome = run_scenario(options)
     s = summarize_run(outcome, plots=options.plots)
     ey = s.get("max_abs_ey_m")

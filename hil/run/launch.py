@@ -35,18 +35,20 @@ from hil.errors import BusError
 from hil.run.children import Child, child_env, hil_argv, wait_ready
 from hil.run.options import RunOptions
 
-__all__ = ["Rig", "STOP_ORDER", "PRIORITIES", "NODES", "BROKER"]
+__all__ = ["Rig", "STOP_ORDER", "PRIORITIES", "NODES", "BROKER", "LIVE"]
 
 log = logging.getLogger("hil.run")
 
-#: Order in which the children are stopped (the logger last, so it records everything).
-STOP_ORDER = ("ecu", "plant", "gateway", "logger")
+#: Order in which the children are stopped (the logger last, so it records everything; then the live server).
+STOP_ORDER = ("ecu", "plant", "gateway", "logger", "live")
 #: SCHED_FIFO priorities with ``--rt``: gateway above the nodes (it is on every path), broker below.
 PRIORITIES = {"gateway": 85, "plant": 80, "ecu": 80, "broker": 70}
 #: The looping node processes, in start order.
 NODES = ("gateway", "plant", "ecu")
 #: The embedded bus broker's name in messages.
 BROKER = "bus broker"
+#: The live server's process name (``hil run --live``, :mod:`hil.run.live`).
+LIVE = "live"
 
 
 class Rig:
@@ -136,6 +138,13 @@ class Rig:
         if self.probe:
             logger += ["--metadata", f"{HOST_PROBE_METADATA}={self.run_dir / 'host_probe.json'}"]
         timeout = self.options.ready_timeout_s
+        if self.options.live is not None:  # before the logger: it sends its feed from its first message on
+            if not wait_ready([self._spawn(LIVE, ["live", "--listen", self.options.live])], timeout, abort=abort):
+                return False
+            info = self.children[LIVE].ready_info()
+            logger += ["--live-to", info["feed"]]
+            print(f"hil run: live: {info['ws']} (Foxglove: Open connection -> Foxglove WebSocket; layout "
+                  "docs/foxglove/hil-layout.json)", file=sys.stderr, flush=True)
         if not wait_ready([self._spawn("logger", logger)], timeout, abort=abort):
             return False
         timing_to = self.children["logger"].ready_info().get("timing", "")

@@ -61,6 +61,9 @@ class RunOptions:
         At the end, the longest the logger is given to finish its file (s).
     progress
         Show a progress display on stderr.
+    live
+        Serve the run while it runs to Foxglove at this loopback WebSocket address (``hil live``,
+        :mod:`hil.run.live`); ``None``: no live server.
     """
 
     scenario_file: Path
@@ -79,6 +82,7 @@ class RunOptions:
     logger_idle_s: float = 10.0
     logger_max_s: float = 300.0
     progress: bool = True
+    live: str | None = None
 
     def __post_init__(self) -> None:
         if self.name is not None:
@@ -89,6 +93,10 @@ class RunOptions:
             raise ConfigError(f"--probe-s must be >= 0, got {self.probe_s}")
         if not self.ready_timeout_s > 0:
             raise ConfigError(f"--ready-timeout must be > 0 s, got {self.ready_timeout_s}")
+        if self.live is not None:
+            from hil.run.live import parse_listen
+
+            parse_listen(self.live)
         for node, cpu in self.cpus.items():
             if node not in PIN_TARGETS or not 0 <= int(cpu) < (os.cpu_count() or 1):
                 raise ConfigError(f"cannot pin {node} to CPU {cpu}")

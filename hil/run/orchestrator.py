@@ -41,7 +41,7 @@ from pathlib import Path
 
 from hil.errors import BusError, ConfigError
 from hil.run.hygiene import STOP_SIGNALS
-from hil.run.launch import BROKER, NODES, PRIORITIES, STOP_ORDER, Rig
+from hil.run.launch import BROKER, LIVE, NODES, PRIORITIES, STOP_ORDER, Rig
 from hil.run.options import RunOptions, check_run_name, prepare_run_dir
 from hil.run.outcome import ProcessRecord, RunOutcome, RunStatus
 
@@ -165,6 +165,10 @@ def _watch_processes(rig: Rig, verdict: _Verdict, t: float) -> bool:
             continue
         c.exit_t_s = t
         c.poll_lines()
+        if c.name == LIVE:  # a viewer's server: the run and its log go on without it
+            log.warning("hil run: the live server exited with status %s at t=%.1f s (%s); the run goes on",
+                        code, t, c.stderr_tail() or "no message")
+            continue
         if not (code == 0 and c.name in NODES and c.done):
             died = True
             if rig.server is not None and not rig.server.running:
