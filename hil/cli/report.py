@@ -43,8 +43,8 @@ def run(args: argparse.Namespace) -> int:
     m = a.metrics()
     for note in a.notes:
         print(f"hil report: {note}", file=sys.stderr)
-    keys = ("period_jitter_p99_s", "wake_latency_p99_s", "deadline_misses", "delay_fwd_p99_s", "delay_back_p99_s",
-            "frames_lost", "max_abs_ey_m")
+    keys = ("period_jitter_p99_s", "heartbeat_jitter_p99_s", "wake_latency_p99_s", "deadline_misses",
+            "delay_fwd_p99_s", "delay_back_p99_s", "frames_lost", "max_abs_ey_m")
     print(", ".join(f"{k} {format_value(k, m[k])}" for k in keys))
     print(f"wrote {page}")
     return 0

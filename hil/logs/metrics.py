@@ -18,7 +18,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
-__all__ = ["RunMetrics", "compute_metrics", "tracking_metrics", "metric_names", "metrics_table", "ITEM_ONLY"]
+__all__ = ["RunMetrics", "compute_metrics", "tracking_metrics", "metric_names", "metrics_table", "ITEM_ONLY",
+           "frame_role", "jitter_groups", "CONTROL_PEERS"]
 
 _NAN = math.nan
 _PCT = ("p50", "p90", "p99", "p99_9", "max")
@@ -34,8 +35,11 @@ def _m(unit: str, definition: str, source: str, items: str = "", family: str = "
 #: Bases that exist only per item (``frames.<segment>``).
 ITEM_ONLY = {"frames": ("frames", "frames logged on one segment", _LOG, "`.<segment>`")}
 
-_JIT = ("worst, over the cyclic messages on their sender's segment, of \\|gap − cycle time\\| of the logged "
-        "receive times")
+_JIT = ("**control frames** (sent by one controller node to the other: `STEERING_CMD`, `TRACKING_STATE`, "
+        "`TRACKING_AUX`, 1 ms): worst, over those messages on their sender's segment, of \\|gap − cycle time\\| "
+        "of the logged receive times")
+_HB = ("**heartbeats** (messages with a `NODE_STATE`: `ECU_STATUS`, `PLANT_STATUS`, 100 ms): the same, over "
+       "those messages on their sender's segment")
 _WAKE = ("worst node's loop wake latency (release to wake), every cycle: the node's exit statistics, "
          "else its `/timing` channel")
 _DELAY = "receive time on the far segment − on the near one of the same frame (frames matched across the segments)"
@@ -53,10 +57,15 @@ class RunMetrics:
     period_jitter_p99_s: float = _m("s", _JIT, _LOG, family="jitter")
     period_jitter_p99_9_s: float = _m("s", _JIT, _LOG, family="jitter")
     period_jitter_max_s: float = _m("s", _JIT, _LOG, family="jitter")
-    late_frames: float = _m("frames", "frames after a gap longer than 1.5 cycle times, summed over those messages",
-                            _LOG, "`.<MESSAGE>@<segment>`")
-    cycles_missed: float = _m("cycles", "cycles a gap of m cycle times skipped (m − 1 each), summed over those "
-                              "messages", _LOG)
+    heartbeat_jitter_p50_s: float = _m("s", _HB, _LOG, family="heartbeat")
+    heartbeat_jitter_p90_s: float = _m("s", _HB, _LOG, family="heartbeat")
+    heartbeat_jitter_p99_s: float = _m("s", _HB, _LOG, family="heartbeat")
+    heartbeat_jitter_p99_9_s: float = _m("s", _HB, _LOG, family="heartbeat")
+    heartbeat_jitter_max_s: float = _m("s", _HB, _LOG, family="heartbeat")
+    late_frames: float = _m("frames", "control frames after a gap longer than 1.5 cycle times, summed over those "
+                            "messages", _LOG, "`.<MESSAGE>@<segment>` (any message)")
+    cycles_missed: float = _m("cycles", "cycles a gap of m cycle times skipped (m − 1 each), summed over the control "
+                              "frames", _LOG)
     wake_latency_p50_s: float = _m("s", _WAKE, _COUNTERS, "`.<node>` (p50, p99, max)", "wake")
     wake_latency_p90_s: float = _m("s", _WAKE, _COUNTERS, family="wake")
     wake_latency_p99_s: float = _m("s", _WAKE, _COUNTERS, family="wake")
@@ -162,11 +171,48 @@ def tracking_metrics(e_y_m, steer_rad, dt_s: float) -> dict[str, float]:
             "max_steer_rate_rad_s": float(np.max(np.abs(np.diff(u))) / dt_s) if u.size > 1 else _NAN}
 
 
+#: The two controller nodes (DBC node names): a control frame goes from one to the other.
+CONTROL_PEERS = {"ECU": "PLANT", "PLANT": "ECU"}
+
+
+def frame_role(message) -> str:
+    """What a DBC message is to the jitter metrics: ``"control"``, ``"heartbeat"`` or ``"other"`` (one definition).
+
+    ``heartbeat``: a node status frame (it has a ``NODE_STATE`` signal). ``control``: sent by one
+    controller node and received by the other (:data:`CONTROL_PEERS`): in the rig's DBC
+    ``STEERING_CMD``, ``TRACKING_STATE``, ``TRACKING_AUX``, every control period. The rest (the
+    10 ms telemetry, ``RIG_CONTROL``) has per-message jitter items only.
+    """
+    if any(sig.name == "NODE_STATE" for sig in message.signals):
+        return "heartbeat"
+    receivers = set(message.receivers or ())
+    if any(CONTROL_PEERS.get(s) in receivers for s in message.senders or ()):
+        return "control"
+    return "other"
+
+
+def jitter_groups(a) -> dict[str, list]:
+    """The period-jitter entries each jitter family covers: ``{"control": [...], "heartbeat": [...]}``.
+
+    Of :meth:`hil.logs.analysis.RunAnalysis.headline_jitter` (the cyclic messages on their sender's
+    segment), by :func:`frame_role`.
+    """
+    out: dict[str, list] = {"control": [], "heartbeat": []}
+    for pj in a.headline_jitter():
+        cols = a.decoded.messages.get(pj.message)
+        role = frame_role(cols.decoder.message) if cols is not None else "other"
+        if role in out:
+            out[role].append(pj)
+    return out
+
+
 def _jitter(a, v: dict, items: dict) -> None:
-    head = a.headline_jitter()
-    for p in _PCT:
-        vals = [getattr(pj.jitter, f"{p}_s") for pj in head if pj.jitter.n]
-        v[f"period_jitter_{p}_s"] = max(vals) if vals else _NAN
+    groups = jitter_groups(a)
+    for family, name in (("control", "period_jitter"), ("heartbeat", "heartbeat_jitter")):
+        for p in _PCT:
+            vals = [getattr(pj.jitter, f"{p}_s") for pj in groups[family] if pj.jitter.n]
+            v[f"{name}_{p}_s"] = max(vals) if vals else _NAN
+    head = groups["control"]
     v["late_frames"] = float(sum(pj.late_frames for pj in head)) if head else _NAN
     v["cycles_missed"] = float(sum(pj.cycles_missed for pj in head)) if head else _NAN
     for pj in a.messages:
