@@ -112,12 +112,14 @@ def test_html_report_is_self_contained(run, tmp_path):
     page = write_report(analyse_run(folder), tmp_path / "rep")
     html = page.read_text(encoding="utf-8")
     uris = re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", html)
-    assert len(uris) == 4  # tracking, jitter, latency, delay
+    assert len(uris) == 5  # tracking, trajectory, jitter, latency, delay
     for u in uris:
         assert base64.b64decode(u)[:8] == b"\x89PNG\r\n\x1a\n"
     assert not re.search(r"""(src|href)\s*=\s*['"](?!data:)""", html)  # nothing to fetch: opens without a server
     assert "TRACKING_STATE@plant" in html and "injected delay" in html.lower()
-    for name in ("tracking.png", "jitter.png", "latency.png", "delay.png", "report.json"):
+    assert "alt='trajectory.png'" in html and "replay of the applied inputs" in html
+    assert "heartbeat_jitter_p99_s" in html and "run time since START" in html
+    for name in ("tracking.png", "trajectory.png", "jitter.png", "latency.png", "delay.png", "report.json"):
         assert (tmp_path / "rep" / name).stat().st_size > 0
 
 
@@ -148,3 +150,45 @@ def test_envelope_keeps_extremes_and_bounds_points():
     y[54_321] = 5.0
     ex, ey = envelope(x, y, max_points=1000)
     assert ex.size <= 1000 and ey.max() == 5.0 and ey.min() == y.min()
+
+
+def test_the_headline_jitter_is_the_control_frames_and_the_heartbeats_are_apart(run):
+    from hil.logs.metrics import frame_role
+
+    _, folder = run
+    a = analyse_run(folder)
+    m = a.metrics()
+    roles = {msg.name: frame_role(msg) for msg in load_dbc().messages}
+    assert {n for n, r in roles.items() if r == "control"} == {"STEERING_CMD", "TRACKING_STATE", "TRACKING_AUX"}
+    assert {n for n, r in roles.items() if r == "heartbeat"} == {"ECU_STATUS", "PLANT_STATUS", "GATEWAY_STATUS",
+                                                                  "LOGGER_STATUS"}
+    by_key = {pj.key: pj for pj in a.messages}
+    control = [by_key[k] for k in ("STEERING_CMD@ecu", "TRACKING_STATE@plant", "TRACKING_AUX@plant")]
+    heart = [by_key[k] for k in ("ECU_STATUS@ecu", "PLANT_STATUS@plant") if k in by_key]
+    assert heart, sorted(by_key)
+    for p in ("p50", "p90", "p99", "p99_9", "max"):
+        assert m[f"period_jitter_{p}_s"] == max(getattr(pj.jitter, f"{p}_s") for pj in control)
+        assert m[f"heartbeat_jitter_{p}_s"] == max(getattr(pj.jitter, f"{p}_s") for pj in heart)
+    # the 10 ms telemetry is in neither headline, only per message
+    assert m["late_frames"] == sum(pj.late_frames for pj in control)
+    assert "period_jitter_p99_s.VEHICLE_STATE@plant" in m
+
+
+def test_every_plot_has_one_run_time_axis_frames_and_steps_agree_on_it(run):
+    syn, folder = run
+    a = analyse_run(folder)
+    clock = a.clock
+    assert clock.source == "TRACKING_STATE of plant step 0"
+    t, step = a.decoded.signal("TRACKING_STATE", "STEP", "plant")
+    # A frame of plant step k is at k dt on the axis, late by its own wake latency (injected, < PLANT_WAKE_MAX_S)
+    # minus step 0's: the plant's schedule is the axis, the receive times lie on it within that latency.
+    lag = clock.of_ns(t) - clock.of_step(step)
+    truth = (syn.plant_wake_ns[step] - syn.plant_wake_ns[0]) / 1e9
+    assert np.max(np.abs(lag - truth)) <= 2e-9
+    assert np.max(np.abs(lag)) <= PLANT_WAKE_MAX_S
+    # The ECU's commands (steering plot) are on the same axis: ECU step m half a period after plant step m.
+    t_cmd, _ = a.decoded.signal("STEERING_CMD", "DELTA_F", "ecu")
+    assert np.array_equal(a.tracking.steer_t_s, clock.of_ns(t_cmd))
+    m = np.arange(t_cmd.size)
+    ecu_lag = a.tracking.steer_t_s - clock.of_step(m)
+    assert np.all(ecu_lag >= 0) and np.all(ecu_lag <= 1e-3 + ECU_WAKE_MAX_S + PLANT_WAKE_MAX_S)

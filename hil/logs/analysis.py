@@ -41,23 +41,13 @@ from hil.logs.decode import DecodedLog, Decoder
 from hil.logs.jitter import PeriodJitter, match_delays, node_timing, period_jitter
 from hil.logs.loss import DIRECTIONS, SENDER_SEGMENT, FrameAccounting, account_frames
 from hil.logs.offline import SimComparison, offline_comparison
+from hil.logs.timebase import run_clock, unwrap_step
 from hil.rt.hostprobe import HostProbe, read_host_probe
 
 __all__ = ["SENDER_SEGMENT", "DIRECTIONS", "TrackingStats", "SimComparison", "RunAnalysis", "resolve_run",
            "analyse_run", "unwrap_step", "per_step", "rig_trace"]
 
 _FAILSAFE_STATE = 3  # NodeState.FAILSAFE
-
-
-def unwrap_step(step: np.ndarray, bits: int = 16) -> np.ndarray:
-    """Undo the ``2**bits`` wrap of a ``STEP`` signal (a step back by more than half the range is a wrap)."""
-    s = np.asarray(step, dtype=np.int64)
-    if s.size == 0:
-        return s
-    half = 1 << (bits - 1)
-    d = np.diff(s)
-    wraps = np.concatenate(([0], np.cumsum(d < -half) - np.cumsum(d > half)))
-    return s + wraps * (1 << bits)
 
 
 def per_step(steps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,7 +84,7 @@ class TrackingStats:
         ``TRACKING_STATE.E_Y`` on the plant's segment: the first frame of each of those steps.
     steer_rad : ndarray
     steer_t_s : ndarray
-        Receive time of the commands [s since the first frame].
+        Receive time of the commands in run time [s] (:mod:`hil.logs.timebase`).
     """
 
     max_abs_ey_m: float
@@ -132,7 +122,9 @@ class RunAnalysis:
     loops: dict = field(default_factory=dict)
     frames_accounting: FrameAccounting = field(default_factory=FrameAccounting)
     plan: object = field(default=None, repr=False)
+    clock: object = field(default=None, repr=False)
     _metrics: object = field(default=None, repr=False, compare=False)
+    _applied: object = field(default=None, repr=False, compare=False)
 
     def headline_jitter(self) -> list[PeriodJitter]:
         """The message/segment pairs the headline jitter metrics cover (senders' own segments)."""
@@ -144,6 +136,21 @@ class RunAnalysis:
             if s in SENDER_SEGMENT:
                 return SENDER_SEGMENT[s]
         return None
+
+    def applied_comparison(self):
+        """The replay of the run's objects through the inputs its log shows, against the rig (computed once).
+
+        :func:`hil.logs.applied.compare_applied` of the plan and the tracking trace; ``None`` without a plan
+        or ``TRACKING_STATE`` frames. Raises :class:`~hil.errors.HilError` when the replay is not possible.
+        """
+        if self._applied is None:
+            tr = self.tracking
+            if self.plan is None or tr is None or tr.e_y_m.size == 0:
+                return None
+            from hil.logs.applied import compare_applied
+
+            self._applied = compare_applied(self.plan, self.decoded, tr.steps, tr.e_y_m)
+        return self._applied
 
     def failsafe_entries(self) -> dict[str, int]:
         """Fail-safe entries per node (plant, ECU): the node's own count, else its heartbeats' in the log."""
@@ -244,7 +251,7 @@ def _plan_of(scenario, outcome):
         return None, f"the run cannot be planned ({str(exc).splitlines()[0][:160]})"
 
 
-def _tracking(decoded, table, dt: float, t_first: int) -> TrackingStats | None:
+def _tracking(decoded, table, dt: float, clock) -> TrackingStats | None:
     """One ``e_y`` per plant step (the first frame of each) on the plant segment, the commands on the ECU's."""
     from hil.logs.metrics import tracking_metrics
 
@@ -258,7 +265,7 @@ def _tracking(decoded, table, dt: float, t_first: int) -> TrackingStats | None:
     steps, e_y = per_step(unwrap_step(step), e_y)
     steer = np.asarray(steer, dtype=float)
     m = tracking_metrics(e_y, steer, dt)
-    return TrackingStats(**m, steps=steps, e_y_m=e_y, steer_rad=steer, steer_t_s=(t_cmd - t_first) / 1e9)
+    return TrackingStats(**m, steps=steps, e_y_m=e_y, steer_rad=steer, steer_t_s=clock.of_ns(t_cmd))
 
 
 def _period_jitter(decoded, table) -> list[PeriodJitter]:
@@ -371,7 +378,8 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None, plan=None) 
         ts = decoded.messages.get("TRACKING_STATE")
         dt = ts.decoder.message.cycle_time / 1000.0 if ts is not None and ts.decoder.message.cycle_time else 1e-3
     delays = _delays(decoded, table)
-    tracking = _tracking(decoded, table, dt, t_first)
+    clock = run_clock(decoded, dt)
+    tracking = _tracking(decoded, table, dt, clock)
     sim = None
     if simulate:
         sim, why = _simulate(plan, tracking, why)
@@ -388,7 +396,7 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None, plan=None) 
         frames=frames, duration_s=duration_s, dt_s=dt, messages=_period_jitter(decoded, table), nodes=timing,
         delays=delays, tracking=tracking, sim=sim, failsafe_events=_heartbeat_failsafes(decoded, table),
         host_probe=probe, summary_json=summary, notes=notes, decoded=decoded, counters=counters,
-        loops=_loops(counters, timing), frames_accounting=accounting, plan=plan,
+        loops=_loops(counters, timing), frames_accounting=accounting, plan=plan, clock=clock,
     )
 
 

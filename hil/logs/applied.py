@@ -42,7 +42,7 @@ import numpy as np
 
 from hil.can.enums import CMD_AGE_NONE, CMD_SEQ_MODULO
 
-__all__ = ["AppliedInputs", "applied_inputs", "AppliedComparison", "replay", "compare_applied"]
+__all__ = ["AppliedInputs", "applied_inputs", "AppliedComparison", "replay", "replay_with_steering", "compare_applied"]
 
 _WRAP = 1 << 16
 
@@ -204,6 +204,8 @@ class AppliedComparison:
         The reconstructed inputs.
     e_y_sim_m
         The replay's ``E_Y`` per plant step (quantized, noise included).
+    steer_sim_rad
+        The replay's ``DELTA_F`` per ECU step it ran (quantized).
     """
 
     steps: int
@@ -212,10 +214,19 @@ class AppliedComparison:
     ecu_lag_steps: int
     applied: AppliedInputs
     e_y_sim_m: np.ndarray = field(repr=False)
+    steer_sim_rad: np.ndarray = field(default=None, repr=False)
 
 
 def replay(plan, inputs: AppliedInputs) -> np.ndarray:
     """The plant's sent ``E_Y`` per step when the plan's own node objects are stepped through ``inputs``.
+
+    (:func:`replay_with_steering` also returns the ECU's commands.)
+    """
+    return replay_with_steering(plan, inputs)[0]
+
+
+def replay_with_steering(plan, inputs: AppliedInputs) -> tuple[np.ndarray, np.ndarray]:
+    """``(E_Y per plant step, DELTA_F per ECU step run)`` of the plan's node objects stepped through ``inputs``.
 
     Plant step ``k`` integrates ``[k, k+1]`` with the (quantized) command of ECU step
     ``applied[k]`` (0 before any); each ECU step ``m`` runs once plant step ``echo(m)`` exists,
@@ -248,11 +259,11 @@ def replay(plan, inputs: AppliedInputs) -> np.ndarray:
             m += 1
         j = int(inputs.applied[k]) if k < inputs.applied.size else -1
         if j >= m:  # a command the ECU had not computed yet in the log's own order: the log is inconsistent
-            return y[: k + 1]
+            return y[: k + 1], u[:m]
         if k + 1 < n and j >= 0:
             ages[k + 1] = k - int(inputs.echo[j]) if k - int(inputs.echo[j]) < CMD_AGE_NONE else -1
         x = plant.model.step(x, u[j] if j >= 0 else 0.0, plant.curvature_at_step(k), plant.disturbance_at(k))
-    return y
+    return y, u[:m]
 
 
 def compare_applied(plan, decoded, rig_steps: np.ndarray, rig_ey: np.ndarray) -> AppliedComparison:
@@ -261,13 +272,13 @@ def compare_applied(plan, decoded, rig_steps: np.ndarray, rig_ey: np.ndarray) ->
     ``rig_steps``, ``rig_ey``: the plant's logged ``TRACKING_STATE`` (unwrapped steps, one per step).
     """
     inputs = applied_inputs(decoded, plan.n_steps, link_loss=plan.gateway.fwd_loss.kind != "none")
-    y = replay(plan, inputs)
+    y, u = replay_with_steering(plan, inputs)
     lag = int(max(0, np.max(inputs.echo - np.arange(inputs.echo.size), initial=0)))
     keep = (rig_steps >= 0) & (rig_steps < y.size)
     s = rig_steps[keep]
     if s.size == 0:
-        return AppliedComparison(0, float("nan"), float("nan"), lag, inputs, y)
+        return AppliedComparison(0, float("nan"), float("nan"), lag, inputs, y, u)
     diff = np.asarray(rig_ey, dtype=float)[keep] - y[s]
     return AppliedComparison(steps=int(s.size), max_abs_ey_m=float(np.max(np.abs(y[: int(s.max()) + 1]))),
                              ey_diff_max_m=float(np.max(np.abs(diff))), ecu_lag_steps=lag, applied=inputs,
-                             e_y_sim_m=y)
+                             e_y_sim_m=y, steer_sim_rad=u)

@@ -2,14 +2,13 @@
 
 Files (PNG via matplotlib, Agg):
 
-``trajectory.png``
-    The reference path, the vehicle's centre of gravity as the plant logged it
-    (``VEHICLE_POSE`` on the plant segment, 100 Hz) and the offline
-    simulation's (:func:`hil.sim.plots.vehicle_xy`).
-``tracking.png``, ``jitter.png``, ``latency.png``, ``delay.png``, ``report.html``, ``report.json``
-    From ``hil report``'s renderer (:func:`hil.logs.report.write_report`):
-    ``e_y`` against the offline simulation and the steering command; the
-    period-jitter histogram; the nodes' wake latency; the delay per direction.
+``tracking.png``, ``trajectory.png``, ``jitter.png``, ``latency.png``, ``delay.png``, ``report.html``, ``report.json``
+    From ``hil report``'s renderer (:func:`hil.logs.report.write_report`), the same
+    files ``hil report`` writes: ``e_y`` and the steering of the rig, the offline
+    simulation and the replay of the applied inputs on one run-time axis; the path
+    and the trajectories (the plant's ``VEHICLE_POSE``, the simulation's); the
+    period jitter of the control frames and of the heartbeats; the nodes' wake
+    latency; the delay per direction.
 ``report.md``
     The headline figures of ``summary.json`` as tables, the plots, the notes.
 
@@ -23,46 +22,9 @@ import logging
 import math
 from pathlib import Path
 
-import numpy as np
-
-__all__ = ["write_run_report", "plot_trajectory", "markdown_report"]
+__all__ = ["write_run_report", "markdown_report"]
 
 log = logging.getLogger("hil.run")
-
-
-def plot_trajectory(path, summary: dict, out: Path, *, speed_mps: float, dt_s: float) -> Path | None:
-    """``trajectory.png``: reference path, the logged vehicle position and the offline one."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from hil.sim.plots import vehicle_xy
-
-    tr = summary.get("_traces", {})
-    fig, ax = plt.subplots(figsize=(9, 3.8))
-    s = np.linspace(0.0, path.length_m, 800)
-    xr, yr, _ = path.pose_at(s)
-    ax.plot(xr, yr, "k--", lw=1.2, label="reference path")
-    off = tr.get("offline")
-    if off is not None:
-        x, y = vehicle_xy(path, off[2], speed_mps, dt_s)
-        ax.plot(x, y, lw=1.0, color="C1", label="offline simulation")
-    px, py = tr.get("pose_x_m"), tr.get("pose_y_m")
-    if px is not None and len(px):
-        ax.plot(px, py, lw=1.0, color="C0", label="rig (VEHICLE_POSE)")
-    span = max(1.0, float(np.ptp(yr)))
-    ax.set_ylim(float(yr.min()) - span, float(yr.max()) + span)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(f"{summary['scenario']}: path and trajectory ({summary['clock']}, {summary['bus']})")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    file = out / "trajectory.png"
-    fig.savefig(file, dpi=110)
-    plt.close(fig)
-    return file
 
 
 def _fmt(v, unit: str = "") -> str:
@@ -105,7 +67,9 @@ def markdown_report(summary: dict, images: list[str], notes: list[str]) -> str:
     for n, v in (s.get("wake_latency_s") or {}).items():
         row(f"wake latency {n}", v)
     for key in ("TRACKING_STATE@plant", "STEERING_CMD@ecu", "TRACKING_STATE@ecu", "STEERING_CMD@plant"):
-        row(f"period jitter {key}", (s.get("period_jitter_s") or {}).get(key))
+        row(f"period jitter {key} (control frame)", (s.get("period_jitter_s") or {}).get(key))
+    for key in ("PLANT_STATUS@plant", "ECU_STATUS@ecu"):
+        row(f"period jitter {key} (heartbeat)", (s.get("period_jitter_s") or {}).get(key))
     hp = s.get("host_probe") or {}
     lines += ["", "## Counters", "", "| | |", "|---|---|",
               f"| deadline misses | {', '.join(f'{k} {v}' for k, v in (s.get('deadline_misses') or {}).items())} |",
@@ -124,20 +88,13 @@ def markdown_report(summary: dict, images: list[str], notes: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_run_report(run_dir, summary: dict, *, scenario, path=None) -> list[Path]:
+def write_run_report(run_dir, summary: dict) -> list[Path]:
     """Write the plots and ``report.md`` (and ``report.html`` through ``hil report``'s renderer) into ``run_dir``."""
     from hil.errors import HilError
 
     out = Path(run_dir)
-    path = scenario.build_path() if path is None else path
     files: list[Path] = []
     notes = list(summary.get("notes", []))
-    try:
-        f = plot_trajectory(path, summary, out, speed_mps=scenario.speed_mps, dt_s=scenario.dt_s)
-        if f is not None:
-            files.append(f)
-    except (HilError, ValueError) as exc:
-        notes.append(f"no trajectory plot: {exc}")
     analysis = summary.get("_traces", {}).get("analysis")
     if analysis is not None:
         try:
@@ -145,7 +102,7 @@ def write_run_report(run_dir, summary: dict, *, scenario, path=None) -> list[Pat
 
             verdict = summary.get("message") or None
             files.append(write_report(analysis, out, verdict=verdict))
-            files += sorted(p for p in out.glob("*.png") if p.name != "trajectory.png")
+            files += sorted(out.glob("*.png"))
         except (HilError, ImportError, ValueError, OSError) as exc:
             log.warning("hil run: report renderer failed: %s", exc)
             notes.append(f"report.html not written: {exc}")

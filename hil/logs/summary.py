@@ -169,15 +169,15 @@ def _header(outcome, plan) -> dict:
 def _offline_applied(plan, analysis, notes: list) -> dict | None:
     """The rig's objects replayed through the inputs the log shows each step used, against the rig (:mod:`hil.logs.applied`)."""
     from hil.errors import HilError
-    from hil.logs.applied import compare_applied
 
-    tr = analysis.tracking if analysis is not None else None
-    if tr is None or tr.e_y_m.size == 0:
+    if analysis is None:
         return None
     try:
-        c = compare_applied(plan, analysis.decoded, tr.steps, tr.e_y_m)
+        c = analysis.applied_comparison()  # computed once; the report draws the same replay
     except HilError as exc:
         notes.append(f"no replay of the applied inputs: {exc}")
+        return None
+    if c is None:
         return None
     notes.extend(c.applied.notes)
     return {"steps_compared": c.steps, "max_abs_ey_m": c.max_abs_ey_m, "ey_diff_max_m": c.ey_diff_max_m,
@@ -253,11 +253,6 @@ def _traces(analysis) -> dict:
            "e_y_m": tr.e_y_m if tr else np.zeros(0)}
     if tr is not None:
         out.update(steer_t_s=tr.steer_t_s, steer_rad=tr.steer_rad)
-    _, out["pose_x_m"] = analysis.decoded.signal("VEHICLE_POSE", "X", "plant")
-    _, out["pose_y_m"] = analysis.decoded.signal("VEHICLE_POSE", "Y", "plant")
-    sim = analysis.sim
-    if sim is not None:
-        out["offline"] = (sim.e_y_sim_m, sim.e_y_quantized_m, sim.states, sim.steer_rad)
     return out
 
 
@@ -328,8 +323,7 @@ def summarize_run(outcome, *, plots: bool = True) -> dict:
     if plots:
         from hil.logs.run_report import write_run_report
 
-        plan = outcome.plan if outcome.plan is not None else _replan(outcome)
-        write_run_report(outcome.run_dir, summary, scenario=plan.scenario, path=plan.path)
+        write_run_report(outcome.run_dir, summary)
     return summary
 
 
