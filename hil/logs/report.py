@@ -287,7 +287,7 @@ _CSS = """body{font-family:system-ui,sans-serif;margin:2em auto;max-width:1000px
 .wide{overflow-x:auto}table{border-collapse:collapse;margin:0.5em 0 1.5em;font-size:88%}
 td,th{border:1px solid #ccc;padding:2px 6px;text-align:right;white-space:nowrap}
 th{background:#f3f3f3;white-space:normal}td:first-child,th:first-child{text-align:left}img{max-width:100%}
-.defs td:last-child{text-align:left;white-space:normal}.note{color:#a60}.small{color:#666;font-size:90%}"""
+.defs td:last-child,.defs th:last-child{text-align:left;white-space:normal}.note{color:#a60}.small{color:#666;font-size:90%}"""
 
 
 def _table(headers: list[str], rows: list[list[str]], cls: str = "") -> str:
