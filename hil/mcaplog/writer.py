@@ -346,6 +346,7 @@ class RunLogWriter:
             self._define_live()
         #: The foxglove scene channels (None: not written), :mod:`hil.mcaplog.foxglove`.
         self.scene = self._open_scene(start_ns, scen_bytes, scenario) if scene else None
+        self.live_flush()  # the scene's static messages go out now
         self._status_seq = 0
         self._frame_enc = L.FrameEncoder()
         self._timing_schema: int | None = None

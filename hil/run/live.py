@@ -166,7 +166,12 @@ class LiveServer:
                 self.channels[cid].log(m.data, log_time=m.log_time)
 
     def poll(self, timeout_s: float = 0.1) -> None:
-        """Serve what the feed delivers within ``timeout_s``."""
+        """Serve what the feed delivers within ``timeout_s``.
+
+        Subscriptions are answered first: a latched message already logged goes again to the new
+        subscriber; one that arrives in this batch reaches it the ordinary way.
+        """
+        self._relog_latched()
         for kind, records in self.feed.receive(timeout_s):
             if kind == "D":
                 self._define(records)
@@ -174,7 +179,6 @@ class LiveServer:
                 self._log(records)
             else:
                 self.ended = True
-        self._relog_latched()
 
     def serve(self, stop: threading.Event, on_ready: Callable[[], None] | None = None) -> None:
         """Serve until ``stop`` is set."""
