@@ -89,6 +89,81 @@ def make_frames(n: int, t0: float = 1.7e9) -> list[can.Message]:
     return out
 
 
+def make_rig_frames(n_ms: int, t0: float = 1.7e9) -> list[tuple[str, can.Message]]:
+    """``(segment, frame)`` of the rig's real traffic for ``n_ms`` plant steps (6.86 frames/ms over both segments).
+
+    Per 1 ms step: TRACKING_STATE, TRACKING_AUX (plant) and STEERING_CMD (ECU), each on both segments (the
+    gateway forwards it); per 10 ms: VEHICLE_STATE, VEHICLE_POSE, PATH_PROGRESS, ACTUATOR_STATE, one step
+    apart, on both; per 100 ms: the three heartbeats on each segment. The mix ``hil log`` sees in a run,
+    VEHICLE_POSE included (it drives the foxglove scene channels).
+    """
+    enc = E2EEncoder(load_dbc())
+    hb = {"NODE_STATE": 2, "FAILSAFE_REASON": 0, "DEADLINE_MISSES": 0, "FRAMES_REJECTED": 0, "WAKE_LATENCY_MAX": 0.001}
+    out = []
+    for k in range(n_ms):
+        t = t0 + k * 1e-3
+        step = k % 65536
+        batch = [("TRACKING_STATE", {"E_Y": 1e-4 * (k % 1000), "DPSI_P": 1e-4 * (k % 300), "STEP": step}),
+                 ("TRACKING_AUX", {"RHO_REF": 1e-5 * (k % 500), "CMD_SEQ": k % 128, "CMD_AGE": 100, "STEP": step}),
+                 ("STEERING_CMD", {"MODE": 2, "DELTA_F": 1e-5 * (k % 2000), "DELTA_F_RATE": 0.0, "STEP": step})]
+        tel = {0: ("VEHICLE_STATE", {"BETA": 0.001, "R": 0.01, "PSI": 1e-3 * (k % 1000)}),
+               1: ("VEHICLE_POSE", {"X": 0.01 * k, "Y": 1e-3 * (k % 2000)}),
+               2: ("PATH_PROGRESS", {"PATH_DONE": 0, "S": 0.01 * k, "STEP": step}),
+               3: ("ACTUATOR_STATE", {"DELTA_APPLIED": 1e-5 * (k % 2000), "V": 10.0, "STEP": step})}.get(k % 10)
+        if tel is not None:
+            batch.append(tel)
+        if k % 100 == 0:
+            batch += [(n, hb) for n in ("PLANT_STATUS", "ECU_STATUS", "GATEWAY_STATUS")]
+        for i, (name, values) in enumerate(batch):
+            m = enc.encode(name, values, timestamp_s=t + i * 1e-5)
+            for j, seg in enumerate(("plant", "ecu")):
+                out.append((seg, can.Message(timestamp=m.timestamp + j * 5e-5, arbitration_id=m.arbitration_id,
+                                             is_extended_id=False, data=bytes(m.data))))
+    return out
+
+
+def bench_writer_rig(n_ms: int, rounds: int, tmp: Path) -> dict:
+    """``RunLogWriter.write_frame`` on the rig's mix (:func:`make_rig_frames`), in the variants this tree has.
+
+    ``default`` is the writer as ``hil log`` runs it; with the foxglove scene (layout 3) also ``no scene``
+    and ``scene + live feed`` (to a bound feed socket). Variants alternate round by round; per variant the
+    best round and the median, in µs of the writing thread's CPU time per frame (``time.thread_time``: the
+    shared host's preemptions do not count, its cache and frequency effects still do).
+    """
+    import inspect
+
+    frames = make_rig_frames(n_ms)
+    scenario = ROOT / "rig" / "scenarios" / "slc_cdob_pid_0p1.toml"
+    params = inspect.signature(RunLogWriter).parameters
+    variants = {"default": {}}
+    feed = None
+    if "scene" in params:
+        from hil.mcaplog.live import FeedReceiver, LiveFeed
+
+        feed = FeedReceiver()
+        variants = {"no scene": {"scene": False}, "default": {}, "scene + live feed": {"live": "feed"}}
+    times: dict[str, list[float]] = {v: [] for v in variants}
+    for _ in range(rounds):
+        for label, kw in variants.items():
+            kw = dict(kw)
+            if kw.get("live") == "feed":
+                kw["live"] = LiveFeed(feed.address)
+            w = RunLogWriter(tmp / "w.mcap", segments=["ecu", "plant"], scenario=scenario, **kw)
+            write = w.write_frame
+            t = time.thread_time()  # CPU time of this thread: a shared host's preemptions do not count
+            for seg, m in frames:
+                write(seg, m)
+            w.finish()
+            times[label].append((time.thread_time() - t) / len(frames) * 1e6)
+            if feed is not None:
+                for _ in feed.receive(0.0):  # empty the socket between rounds
+                    pass
+    if feed is not None:
+        feed.close()
+    return {"frames": len(frames), "rounds": rounds,
+            "us_per_frame": {k: {"best": min(v), "median": sorted(v)[len(v) // 2], "all": v} for k, v in times.items()}}
+
+
 # ----------------------------------------------------------------- writer alone
 
 
@@ -499,12 +574,14 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=50_000)
     ap.add_argument("--seconds", type=float, default=3.0, help="length of the paced embedded runs")
     ap.add_argument("--read-repeat", type=int, default=4, help="reader file = frames x this")
-    ap.add_argument("--only", choices=("throughput", "kills", "line-rate"), default=None,
+    ap.add_argument("--only", choices=("throughput", "kills", "line-rate", "writer"), default=None,
                     help="run one part (default: throughput, i.e. writer/virtual/embedded/reader)")
     ap.add_argument("--kills", type=int, default=20, help="SIGKILLs of hil log (--only kills)")
     ap.add_argument("--line-seconds", type=float, default=150.0, help="length of the line-rate run (--only line-rate)")
     ap.add_argument("--load", type=int, default=3, help="node stand-ins (1 kHz loops, SCHED_FIFO 80 if allowed)")
     ap.add_argument("--duty", type=float, default=0.25, help="busy fraction of each stand-in's 1 ms period")
+    ap.add_argument("--rig-ms", type=int, default=8000, help="plant steps of the rig mix (--only writer)")
+    ap.add_argument("--rounds", type=int, default=5, help="rounds per variant (--only writer)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
@@ -516,6 +593,10 @@ def main() -> int:
             out["kills"] = bench_kills(args.kills, RIG_RATE_HZ, tmp, load=args.load, duty=args.duty, flush_s=1.0,
                                        seed=args.seed)
             print("kills:", json.dumps({k: v for k, v in out["kills"].items() if k != "kills"}, indent=1))
+            return _done(out, args, tmp)
+        if args.only == "writer":
+            out["writer_rig"] = bench_writer_rig(args.rig_ms, args.rounds, tmp)
+            print("writer, rig mix:", json.dumps(out["writer_rig"], indent=1))
             return _done(out, args, tmp)
         if args.only == "line-rate":
             out["line_rate"] = bench_line_rate(args.line_seconds, RIG_RATE_HZ, tmp, load=args.load, duty=args.duty)

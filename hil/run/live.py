@@ -15,7 +15,7 @@ Why a process of its own, at normal priority (and ``nice`` 10 by default):
 the nodes run at SCHED_FIFO 80-85, the broker at 70, the logger at 60; a
 WebSocket server and its client's appetite must never take a cycle from
 them, nor a frame from the log (a crash of the server here costs the log
-nothing). ``docs/mcap.md`` has the measurement with and without ``--live``.
+nothing). ``docs/benchmarks.md`` ("Foxglove live") has the measurement with and without ``--live``.
 
 Channels the logger writes once (the reference path and the vehicle entity:
 channel metadata ``latched = true``) are logged again whenever a client
