@@ -122,9 +122,9 @@ class RunAnalysis:
     loops: dict = field(default_factory=dict)
     frames_accounting: FrameAccounting = field(default_factory=FrameAccounting)
     plan: object = field(default=None, repr=False)
-    clock: object = field(default=None, repr=False)
+    clock: object = field(default=None, repr=False)  #: hil.logs.timebase.RunClock (the run-time axis)
+    applied: object = field(default=None, repr=False)  #: hil.logs.applied.AppliedComparison (the replay)
     _metrics: object = field(default=None, repr=False, compare=False)
-    _applied: object = field(default=None, repr=False, compare=False)
 
     def headline_jitter(self) -> list[PeriodJitter]:
         """The message/segment pairs the headline jitter metrics cover (senders' own segments)."""
@@ -136,21 +136,6 @@ class RunAnalysis:
             if s in SENDER_SEGMENT:
                 return SENDER_SEGMENT[s]
         return None
-
-    def applied_comparison(self):
-        """The replay of the run's objects through the inputs its log shows, against the rig (computed once).
-
-        :func:`hil.logs.applied.compare_applied` of the plan and the tracking trace; ``None`` without a plan
-        or ``TRACKING_STATE`` frames. Raises :class:`~hil.errors.HilError` when the replay is not possible.
-        """
-        if self._applied is None:
-            tr = self.tracking
-            if self.plan is None or tr is None or tr.e_y_m.size == 0:
-                return None
-            from hil.logs.applied import compare_applied
-
-            self._applied = compare_applied(self.plan, self.decoded, tr.steps, tr.e_y_m)
-        return self._applied
 
     def failsafe_entries(self) -> dict[str, int]:
         """Fail-safe entries per node (plant, ECU): the node's own count, else its heartbeats' in the log."""
@@ -380,11 +365,12 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None, plan=None) 
     delays = _delays(decoded, table)
     clock = run_clock(decoded, dt)
     tracking = _tracking(decoded, table, dt, clock)
-    sim = None
+    sim = applied = None
     if simulate:
         sim, why = _simulate(plan, tracking, why)
         if sim is None:
             notes.append(f"no offline comparison: {why}")
+        applied = _replay(plan, decoded, tracking, notes)
     loss_models = {d: plan.gateway.loss(d).kind for d in DIRECTIONS} if plan is not None else None
     gateway_ran = outcome is not None and "gateway" in outcome.processes
     accounting = account_frames(decoded, db, counters, delays, loss_models=loss_models, gateway_ran=gateway_ran)
@@ -396,8 +382,24 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None, plan=None) 
         frames=frames, duration_s=duration_s, dt_s=dt, messages=_period_jitter(decoded, table), nodes=timing,
         delays=delays, tracking=tracking, sim=sim, failsafe_events=_heartbeat_failsafes(decoded, table),
         host_probe=probe, summary_json=summary, notes=notes, decoded=decoded, counters=counters,
-        loops=_loops(counters, timing), frames_accounting=accounting, plan=plan, clock=clock,
+        loops=_loops(counters, timing), frames_accounting=accounting, plan=plan, clock=clock, applied=applied,
     )
+
+
+def _replay(plan, decoded, tracking: TrackingStats | None, notes: list):
+    """The rig's objects replayed through the inputs the log names (:mod:`hil.logs.applied`), or ``None``."""
+    from hil.errors import HilError
+    from hil.logs.applied import compare_applied
+
+    if plan is None or tracking is None or tracking.e_y_m.size == 0:
+        return None
+    try:
+        c = compare_applied(plan, decoded, tracking.steps, tracking.e_y_m)
+    except HilError as exc:
+        notes.append(f"no replay of the applied inputs: {str(exc).splitlines()[0][:160]}")
+        return None
+    notes.extend(c.applied.notes)
+    return c
 
 
 def _simulate(plan, tracking: TrackingStats | None, why: str) -> tuple[SimComparison | None, str]:

@@ -41,19 +41,21 @@ import datetime as _dt
 import difflib
 import math
 import os
+import re
 import socket
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from hil.errors import ConfigError
-from hil.logs.metrics import metric_names
+from hil.logs.metrics import ITEM_ONLY, metric_names
+from hil.logs.units import format_value
+from hil.toml_table import Table, load_toml, shown
 
-__all__ = ["EXIT_PASS", "EXIT_FAIL", "EXIT_BAD_INPUT", "EXIT_NOT_JUDGED", "BASE_METRICS", "Limit", "Budget",
-           "MetricCheck", "BudgetResult", "load_budget", "parse_budget", "check_budget", "junit_xml",
-           "junit_error_xml", "format_table"]
+__all__ = ["EXIT_PASS", "EXIT_FAIL", "EXIT_BAD_INPUT", "EXIT_NOT_JUDGED", "BASE_METRICS", "PER_ITEM", "Limit",
+           "Budget", "MetricCheck", "BudgetResult", "load_budget", "parse_budget", "check_budget", "junit_xml",
+           "junit_error_xml", "write_junit", "xml_text", "format_table"]
 
 EXIT_PASS, EXIT_FAIL, EXIT_BAD_INPUT, EXIT_NOT_JUDGED = 0, 1, 2, 3
 
@@ -87,26 +89,102 @@ class Budget:
     source: str = ""
 
 
-def _number(v, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"{where} must be a finite number, got {v!r}")
-    return float(v)
+def _per_item() -> dict[str, str]:
+    """Base metric -> what names its items, read from :class:`~hil.logs.metrics.RunMetrics`' own field
+    descriptions (``"`.<node>` (p50, p99, max)"`` on a family's first field covers those of the family)."""
+    from dataclasses import fields
+
+    from hil.logs.metrics import ITEM_ONLY, RunMetrics
+
+    def kind(text: str) -> str | None:
+        if "@" in text:
+            return "message@segment"
+        if "<node>.<reason>" in text:
+            return "node[.reason]"
+        if "<node>" in text:
+            return "node"
+        if "`.fwd`" in text:
+            return "direction"
+        if "<segment>" in text:
+            return "segment"
+        return None
+
+    out: dict[str, str] = {}
+    scalar = [f for f in fields(RunMetrics) if f.name != "items"]
+    for f in scalar:
+        k = kind(f.metadata.get("items", ""))
+        if k is None:
+            continue
+        fam, only = f.metadata.get("family", ""), re.search(r"\(([a-z0-9_, ]+)[;)]", f.metadata["items"])
+        members = [g.name for g in scalar if fam and g.metadata.get("family") == fam] or [f.name]
+        if only:
+            pcts = [p.strip() for p in only.group(1).split(",")]
+            members = [m for m in members if any(m.endswith(f"_{p}_s") for p in pcts)] or [f.name]
+        out.update({m: k for m in members})
+    out.update({name: kind(spec[-1]) for name, spec in ITEM_ONLY.items() if kind(spec[-1])})
+    return out
 
 
-def _flatten(prefix: str, value, out: dict, where: str) -> None:
-    if isinstance(value, Mapping):
-        keys = set(value)
-        if keys and keys <= {"min", "max"}:
-            lo = _number(value["min"], f"{where}: {prefix}.min") if "min" in value else None
-            hi = _number(value["max"], f"{where}: {prefix}.max") if "max" in value else None
-            if lo is not None and hi is not None and lo > hi:
-                raise ConfigError(f"{where}: {prefix} has min {lo:g} > max {hi:g}")
-            out[prefix] = Limit(lo, hi)
-            return
-        for k, v in value.items():
-            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out, where)
-        return
-    out[prefix] = Limit(max=_number(value, f"{where}: {prefix}"))
+#: Metrics with per-item values, and what names an item (``frames_lost.fwd``, ``deadline_misses.ecu``):
+#: as :class:`~hil.logs.metrics.RunMetrics` describes its fields.
+PER_ITEM = _per_item()
+#: Metrics that exist only per item.
+ONLY_PER_ITEM = frozenset(ITEM_ONLY)
+_QUALIFIER = {
+    "message@segment": (re.compile(r"^[A-Za-z_][A-Za-z0-9_]*@[^\s@.]+$"), "MESSAGE@segment, e.g. TRACKING_STATE@plant"),
+    "node": (re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$"), "a node name, e.g. ecu"),
+    "node[.reason]": (re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*(\.[A-Za-z0-9_-]+)?$"), "a node, or node.reason"),
+    "direction": (re.compile(r"^(fwd|back)$"), "fwd or back"),
+    "segment": (re.compile(r"^[^\s@.]+$"), "a segment name, e.g. plant"),
+}
+_RANGE_KEYS = ("min", "max")
+
+
+def _limit(parent: Table, key: str) -> Limit:
+    """``parent[key]``: a number (upper limit) or a ``{min, max}`` table (inclusive), checked."""
+    if not isinstance(parent.data.get(key), dict):
+        return Limit(max=parent.number(key))
+    rng = parent.table(key, inline=True)
+    lo, hi = rng.number("min", None), rng.number("max", None)
+    rng.done()
+    if lo is None and hi is None:
+        raise rng.fail("a range needs min, max or both, e.g. { min = 0.095, max = 0.106 }")
+    if lo is not None and hi is not None and lo > hi:
+        raise rng.fail(f"min {lo:g} > max {hi:g}")
+    return Limit(lo, hi)
+
+
+def _qualifier(base: str, item: str, where: str) -> str:
+    kind = PER_ITEM.get(base)
+    if kind is None:
+        per = ", ".join(sorted(PER_ITEM))
+        raise ConfigError(f"{where}: {base} has no per-item values (only {per} do)")
+    pattern, what = _QUALIFIER[kind]
+    if not pattern.match(item):
+        raise ConfigError(f"{where}: {shown(item)} does not name an item of {base} ({what})")
+    return f"{base}.{item}"
+
+
+def _limits(table: Table) -> dict:
+    """``[limits]`` -> ``{metric: Limit}``: every name known, every value a limit (one-line errors)."""
+    out: dict[str, Limit] = {}
+    for key in list(table.data):
+        base, dot, item = str(key).partition(".")
+        check_metric_name(base, table.where)
+        value = table.data[key]
+        if dot:
+            out[_qualifier(base, item, table.key_name(key))] = _limit(table, key)
+        elif isinstance(value, dict) and value and not set(value) & set(_RANGE_KEYS) and base in PER_ITEM:
+            items = table.table(key, inline=True)  # period_jitter_p99_s = { "TRACKING_STATE@plant" = 2e-4 }
+            for sub in list(items.data):
+                out[_qualifier(base, str(sub), items.key_name(sub))] = _limit(items, sub)
+            items.done()
+        elif base in ONLY_PER_ITEM:
+            raise table.fail(f"{base} is per item only ({base}.<{PER_ITEM[base]}>)")
+        else:
+            out[key] = _limit(table, key)
+    table.done()
+    return out
 
 
 def check_metric_name(name: str, where: str = "budget") -> str:
@@ -116,39 +194,29 @@ def check_metric_name(name: str, where: str = "budget") -> str:
         return name
     close = difflib.get_close_matches(base, BASE_METRICS, n=3)
     hint = f"; did you mean {', '.join(close)}?" if close else "; see docs/logs.md for the metric names"
-    raise ConfigError(f"{where}: unknown metric {name!r}{hint}")
+    raise ConfigError(f"{where}: unknown metric {shown(name)}{hint}")
 
 
 def parse_budget(data: Mapping, *, source: str = "budget", default_name: str = "budget") -> Budget:
-    """Validate a parsed budget (a dict as from TOML).
+    """Validate a parsed budget (a dict as from TOML), with the project's one TOML validator.
 
     Raises
     ------
     ConfigError
-        Unknown keys, a missing or empty ``[limits]`` table, a non-number, min > max, an unknown metric.
+        Unknown keys, a missing or empty ``[limits]`` table, an empty or misspelt range, a
+        non-number, min > max, an unknown metric or item (one line each).
     """
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{source}: a budget must be a table")
-    data = dict(data)
-    name = data.pop("name", default_name)
-    if not isinstance(name, str) or not name:
-        raise ConfigError(f"{source}: name must be a non-empty string")
-    data.pop("description", None)
-    noise = data.pop("max_host_noise_p99_s", None)
-    if noise is not None:
-        noise = _number(noise, f"{source}: max_host_noise_p99_s")
-        if noise <= 0:
-            raise ConfigError(f"{source}: max_host_noise_p99_s must be > 0 s")
-    limits_raw = data.pop("limits", None)
-    if data:
-        raise ConfigError(f"{source}: unknown key(s) {', '.join(sorted(data))} (metrics go in the [limits] table)")
-    if not isinstance(limits_raw, Mapping) or not limits_raw:
-        raise ConfigError(f"{source}: needs a [limits] table with at least one metric")
-    limits: dict[str, Limit] = {}
-    _flatten("", limits_raw, limits, source)
-    for k in limits:
-        check_metric_name(k, source)
-    return Budget(name=name, limits=limits, max_host_noise_p99_s=noise, source=source)
+    t = Table(dict(data) if isinstance(data, Mapping) else data, source)
+    name = t.string("name", default_name)
+    t.value("description", str, "")
+    noise = t.number("max_host_noise_p99_s", None, above=0.0)
+    if not t.has("limits"):
+        t.done()  # metrics outside [limits] are the likelier mistake: name them
+    limits = t.table("limits", required=True)
+    t.done()
+    if not limits.data:
+        raise limits.fail("needs at least one metric")
+    return Budget(name=name, limits=_limits(limits), max_host_noise_p99_s=noise, source=source)
 
 
 def load_budget(budget: str | os.PathLike | Mapping | Budget) -> Budget:
@@ -164,17 +232,7 @@ def load_budget(budget: str | os.PathLike | Mapping | Budget) -> Budget:
     if isinstance(budget, Mapping):
         return parse_budget(budget)
     p = Path(budget)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"budget file not found: {p}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"cannot read budget file {p}: {exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: malformed TOML: {exc}") from None
-    return parse_budget(data, source=str(p), default_name=p.stem)
+    return parse_budget(load_toml(p, "budget"), source=str(p), default_name=p.stem)
 
 
 @dataclass(frozen=True)
@@ -233,9 +291,10 @@ class BudgetResult:
 
 
 def _fmt(name: str, v: float) -> str:
-    from hil.logs.report import format_value
-
     return format_value(name, v)
+
+
+
 
 
 def check_budget(metrics: Mapping[str, float], budget: Budget | Mapping | str | os.PathLike, *,
@@ -302,57 +361,80 @@ def format_table(result: BudgetResult) -> str:
     return "\n".join(lines)
 
 
+_XML_BAD = re.compile("[^\t\n\r\x20-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
+
+
+def xml_text(text) -> str:
+    """``text`` with every character XML 1.0 forbids (control characters, lone surrogates) written as ``\\xNN``."""
+    return _XML_BAD.sub(lambda m: f"\\x{ord(m.group()):02x}", str(text))
+
+
+def _el(parent, tag: str, text: str | None = None, **attrs) -> ET.Element:
+    el = ET.SubElement(parent, tag, {k: xml_text(v) for k, v in attrs.items()})
+    if text is not None:
+        el.text = xml_text(text)
+    return el
+
+
+def _root(suite_name: str, n: int, fails: int, errors: int, skipped: int, time_s: str):
+    # <testsuites> carries no "skipped" (Jenkins' junit-10.xsd has none); <testsuite> does.
+    root = ET.Element("testsuites", {"name": "hil check", "tests": str(n), "failures": str(fails),
+                                     "errors": str(errors), "time": time_s})
+    suite = _el(root, "testsuite", name=suite_name, tests=str(n), failures=str(fails), errors=str(errors),
+                skipped=str(skipped), time=time_s, timestamp=_dt.datetime.now().replace(microsecond=0).isoformat(),
+                hostname=socket.gethostname())
+    return root, suite
+
+
+def _xml(root) -> str:
+    ET.indent(root)
+    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
 def junit_xml(result: BudgetResult, *, classname: str | None = None) -> str:
     """JUnit XML of a result: one ``<testcase>`` per metric, a ``<failure>`` with measured vs limit.
 
-    The layout is the common JUnit schema CI systems read (Jenkins, GitLab, GitHub
-    test reporters): ``<testsuites><testsuite ...><properties/><testcase/>...
-    <system-out/></testsuite></testsuites>``. A metric not measured is a failure
-    of type ``NotMeasured``; a run not judged has every testcase ``<skipped>``.
+    Valid against Jenkins' ``junit-10.xsd`` (``tests/data/junit-10.xsd``), which GitLab and GitHub
+    test reporters read too: ``<testsuites><testsuite ...><properties/><testcase/>...
+    <system-out/></testsuite></testsuites>``. A metric not measured is a failure of type
+    ``NotMeasured``; a run not judged has every testcase ``<skipped>``. Every name and text is
+    XML-escaped, and characters XML cannot hold (control characters) are written as ``\\xNN``.
     """
     n = len(result.checks)
     fails = sum(1 for c in result.checks if c.status in ("fail", "missing"))
     skipped = sum(1 for c in result.checks if c.status == "skipped")
-    t = f"{result.time_s:.3f}"
-    root = ET.Element("testsuites", name="hil check", tests=str(n), failures=str(fails), errors="0",
-                      skipped=str(skipped), time=t)
-    suite = ET.SubElement(root, "testsuite", name=result.budget.name, tests=str(n), failures=str(fails),
-                          errors="0", skipped=str(skipped), time=t,
-                          timestamp=_dt.datetime.now().replace(microsecond=0).isoformat(),
-                          hostname=socket.gethostname())
-    props = ET.SubElement(suite, "properties")
+    root, suite = _root(result.budget.name, n, fails, 0, skipped, f"{max(result.time_s, 0.0):.3f}")
+    props = _el(suite, "properties")
     for k, v in (("run", result.run), ("budget", result.budget.source), ("verdict", result.verdict()),
                  ("exit_code", str(result.exit_code)), ("host", result.host_message)):
-        ET.SubElement(props, "property", name=k, value=str(v))
+        _el(props, "property", name=k, value=str(v))
     cls = classname or f"hil.check.{result.budget.name}"
     for c in result.checks:
-        case = ET.SubElement(suite, "testcase", name=c.name, classname=cls, time="0")
+        case = _el(suite, "testcase", name=c.name, classname=cls, time="0")
         if c.status == "fail":
-            el = ET.SubElement(case, "failure", message=c.message, type="BudgetExceeded")
-            el.text = f"{c.name}: {c.message}"
+            _el(case, "failure", f"{c.name}: {c.message}", message=c.message, type="BudgetExceeded")
         elif c.status == "missing":
-            el = ET.SubElement(case, "failure", message=c.message, type="NotMeasured")
-            el.text = c.message
+            _el(case, "failure", c.message, message=c.message, type="NotMeasured")
         elif c.status == "skipped":
-            ET.SubElement(case, "skipped", message=c.message)
-    out = ET.SubElement(suite, "system-out")
-    out.text = format_table(result)
-    ET.indent(root)
-    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+            _el(case, "skipped", message=c.message)
+    _el(suite, "system-out", format_table(result))
+    return _xml(root)
 
 
 def junit_error_xml(message: str, *, run: str = "", budget: str = "") -> str:
     """JUnit XML for a check that could not run (bad input): one ``<testcase>`` with an ``<error>``."""
-    root = ET.Element("testsuites", name="hil check", tests="1", failures="0", errors="1", skipped="0", time="0")
-    suite = ET.SubElement(root, "testsuite", name=Path(budget).stem if budget else "budget", tests="1",
-                          failures="0", errors="1", skipped="0", time="0",
-                          timestamp=_dt.datetime.now().replace(microsecond=0).isoformat(),
-                          hostname=socket.gethostname())
-    props = ET.SubElement(suite, "properties")
+    root, suite = _root(Path(budget).stem if budget else "budget", 1, 0, 1, 0, "0")
+    props = _el(suite, "properties")
     for k, v in (("run", run), ("budget", budget), ("exit_code", str(EXIT_BAD_INPUT))):
-        ET.SubElement(props, "property", name=k, value=v)
-    case = ET.SubElement(suite, "testcase", name="hil check", classname="hil.check", time="0")
-    el = ET.SubElement(case, "error", message=message, type="BadInput")
-    el.text = message
-    ET.indent(root)
-    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+        _el(props, "property", name=k, value=v)
+    case = _el(suite, "testcase", name="hil check", classname="hil.check", time="0")
+    _el(case, "error", message, message=message, type="BadInput")
+    return _xml(root)
+
+
+def write_junit(path: str | os.PathLike, xml: str) -> Path:
+    """Write JUnit XML to ``path``, creating missing folders (``out/hil-check.xml`` in a fresh checkout)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(xml, encoding="utf-8")
+    return p

@@ -35,6 +35,7 @@ import numpy as np
 
 from hil.logs.analysis import RunAnalysis
 from hil.logs.jitter import histogram
+from hil.logs.units import format_value  # the one unit formatter (re-exported)
 
 __all__ = ["MAX_POINTS", "write_report", "envelope", "format_value", "jsonable"]
 
@@ -78,29 +79,6 @@ def envelope(x: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tupl
     xs = x[edges[:-1]]
     xe = x[np.maximum(edges[1:] - 1, edges[:-1])]
     return np.column_stack((xs, xe)).ravel(), np.column_stack((lo, hi)).ravel()
-
-
-def format_value(name: str, v) -> str:
-    """A metric for humans: seconds in ms/us, metres in mm, counts as integers."""
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "—"
-    base = name.split(".", 1)[0]
-    if base.endswith("_rad_s"):
-        return f"{v:.4f} rad/s"
-    if base.endswith("_s"):
-        a = abs(v)
-        if a >= 1:
-            return f"{v:.3f} s"
-        if a >= 1e-3:
-            return f"{v * 1e3:.3f} ms"
-        return f"{v * 1e6:.1f} µs"
-    if base.endswith("_m"):
-        return f"{v * 1e3:.3f} mm"
-    if base.endswith("_rad"):
-        return f"{v * 1e3:.3f} mrad"
-    if float(v).is_integer():
-        return f"{int(v)}"
-    return f"{v:.6g}"
 
 
 def jsonable(obj):
@@ -384,24 +362,11 @@ def _img(name: str, png: bytes) -> str:
     return f"<p><img alt='{html.escape(name)}' src='data:image/png;base64,{base64.b64encode(png).decode()}'></p>"
 
 
-def _applied(a: RunAnalysis):
-    """The replay of the applied inputs, when the run was compared with a simulation at all (else None, noted)."""
-    from hil.errors import HilError
-
-    if a.sim is None:
-        return None
-    try:
-        return a.applied_comparison()
-    except HilError as exc:
-        a.notes.append(f"no replay of the applied inputs: {str(exc).splitlines()[0][:160]}")
-        return None
-
-
 def write_report(a: RunAnalysis, out_dir: str | os.PathLike, *, verdict: str | None = None) -> Path:
     """Write ``report.html``, ``report.json`` and the PNG plots into ``out_dir``; returns the HTML's path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    applied = _applied(a)
+    applied = a.applied  # the replay of the applied inputs (hil.logs.applied), None where not possible
     images = _plots(a, applied)
     for name, png in images.items():
         (out / name).write_bytes(png)

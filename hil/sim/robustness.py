@@ -39,8 +39,8 @@ from hil.sim.closed_loop import ProgressFn, RunSpec, SimResult, simulate
 
 __all__ = [
     "alternating_delay", "Fault", "FAULTS", "CONTROLLERS", "GOALS",
-    "RobustnessMatrix", "run_robustness", "run_estimator_study", "write_robustness_csv", "goal_report",
-    "table_text", "row_label",
+    "RobustnessMatrix", "robustness_runs", "run_robustness", "run_estimator_study", "write_robustness_csv",
+    "goal_report", "table_text", "row_label",
     "ROBUSTNESS_COLUMNS",
 ]
 
@@ -126,19 +126,16 @@ class RobustnessMatrix:
         return out
 
 
-def run_robustness(
-    *,
+def robustness_runs(
     controllers: Sequence[tuple[str, bool]] = CONTROLLERS,
     faults: Sequence[Fault] = FAULTS,
     config: ControllerConfig = ControllerConfig(),
-    progress: ProgressFn | None = None,
-) -> RobustnessMatrix:
-    """Simulate every controller under every fault in one batch."""
+) -> tuple[list[tuple[str, bool, Fault]], list[RunSpec], dict]:
+    """The matrix's cells, their runs and the :func:`simulate` keywords (run-out, the faults' input delays)."""
     from hil.paths import get_path
 
     path = get_path(PATH)
     dt = config.dt_s
-    settle = RUN_S - path.length_m / SPEED_MPS
     n = math.ceil(round(RUN_S / dt, 6))
     known = round(CONFIGURED_DELAY_S / dt)
     steps = {f.name: f.delay_steps(n, dt) for f in faults}
@@ -150,10 +147,21 @@ def run_robustness(
                                  plant=f.plant, disturbance=f.disturbance, known_delay_steps=known,
                                  estimate_delay=est))
             delays.append(steps[f.name])
-    # The objects: the faults need the plant, disturbance and estimator inputs the kernel lacks.
-    result = simulate(specs, config=config, settle_s=settle, delay_fwd=StreamDelay(np.stack(delays)),
-                      progress=progress, engine="objects")
-    return RobustnessMatrix(cells=cells, result=result)
+    kw = {"config": config, "settle_s": RUN_S - path.length_m / SPEED_MPS, "delay_fwd": StreamDelay(np.stack(delays))}
+    return cells, specs, kw
+
+
+def run_robustness(
+    *,
+    controllers: Sequence[tuple[str, bool]] = CONTROLLERS,
+    faults: Sequence[Fault] = FAULTS,
+    config: ControllerConfig = ControllerConfig(),
+    progress: ProgressFn | None = None,
+    engine: str = "auto",
+) -> RobustnessMatrix:
+    """Simulate every controller under every fault in one batch (``engine``: see :func:`simulate`)."""
+    cells, specs, kw = robustness_runs(controllers, faults, config)
+    return RobustnessMatrix(cells=cells, result=simulate(specs, progress=progress, engine=engine, **kw))
 
 
 def write_robustness_csv(rows: list[dict], file: FsPath, columns: Sequence[str] = ROBUSTNESS_COLUMNS) -> None:
@@ -201,7 +209,7 @@ def table_text(rows: list[dict]) -> str:
 
 
 def run_estimator_study(*, config: ControllerConfig = ControllerConfig(), fault: str = "delay_0p15",
-                        progress: ProgressFn | None = None) -> list[dict]:
+                        progress: ProgressFn | None = None, engine: str = "auto") -> list[dict]:
     """What the online delay estimate buys under ``fault`` (true 0.15 s, 0.1 s configured).
 
     Rows: the Smith predictor with and without the estimate; the filtered Smith
@@ -217,7 +225,7 @@ def run_estimator_study(*, config: ControllerConfig = ControllerConfig(), fault:
              (config, "fsp_pid", True, config.robust.estimated_delay_uncertainty)]
     out = []
     for cfg, ctrl, est, kappa in cases:
-        m = run_robustness(controllers=[(ctrl, est)], faults=[f], config=cfg)
+        m = run_robustness(controllers=[(ctrl, est)], faults=[f], config=cfg, engine=engine)
         row = m.rows()[0]
         out.append(row | {"delay_uncertainty": kappa if kappa is not None else ""})
         if progress is not None:
