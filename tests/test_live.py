@@ -38,6 +38,7 @@ from hil.run.live import LiveServer, parse_listen  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "rig" / "scenarios" / "smoke.toml"
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+UNKNOWN_CHANNEL = re.compile(r"Unknown channel ID: (\d+)")
 
 
 class WsClient:
@@ -50,6 +51,7 @@ class WsClient:
         self.subprotocol = None
         self.server_info = None
         self.closed = False  # the server closed the connection cleanly (hil live at the end of a run)
+        self.resubscribed = 0  # subscriptions the server refused as an unknown channel and that were sent again
         self.error: BaseException | None = None
         self._stop = threading.Event()
         self._connected = threading.Event()
@@ -89,6 +91,18 @@ class WsClient:
                                     new.append({"id": sid, "channelId": c["id"]})
                             if new:
                                 await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                        elif d["op"] == "status" and (m_id := UNKNOWN_CHANNEL.search(d.get("message", ""))):
+                            # foxglove-sdk 0.30 can refuse a subscription to a channel it advertised a moment
+                            # before (it is not yet in the client's channel map); as Foxglove does when you
+                            # toggle a topic, subscribe again.
+                            cid = int(m_id.group(1))
+                            if cid in self.advertised and self.resubscribed < 10:
+                                self.resubscribed += 1
+                                await asyncio.sleep(0.05)
+                                sid = len(subs) + 1
+                                subs[sid] = self.advertised[cid]["topic"]
+                                await ws.send(json.dumps({"op": "subscribe",
+                                                          "subscriptions": [{"id": sid, "channelId": cid}]}))
                     elif m[0] == 1:  # message data: opcode, subscription id, log time, payload
                         sid, t_ns = struct.unpack_from("<IQ", m, 1)
                         self.received.setdefault(subs[sid], []).append((t_ns, bytes(m[13:])))
