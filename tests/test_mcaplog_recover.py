@@ -170,6 +170,24 @@ def test_fuzz_truncated_or_damaged_files_recover_or_fail_in_one_line(tmp_path, z
     assert _stock_read(out)[0] == report.messages
 
 
+def test_a_damaged_schema_record_never_leaves_a_channel_without_its_schema(tmp_path, zstd_log):
+    """A flipped byte in a schema record's id registers the schema under another id: the channels naming the
+    original id must be left out (their messages are orphans, reported), never written into a file the mcap
+    library refuses ("no schema record found"). Every schema record of a crashed log (no summary repeats the
+    schemas), in turn; the fuzz found it."""
+    crashed = zstd_log[: len(zstd_log) * 2 // 3]
+    schemas = [a for op, a, _ in _record_spans(crashed) if op == S.OP_SCHEMA]
+    assert len(schemas) >= 10
+    src, out = tmp_path / "f.mcap", tmp_path / "o.mcap"
+    for a in schemas:
+        buf = bytearray(crashed)
+        buf[a + 9] ^= 0x55  # the low byte of the schema id (after opcode and record length)
+        src.write_bytes(bytes(buf))
+        report = recover(src, out)
+        assert _stock_read(out)[0] == report.messages
+        assert any("left out: its schema" in p for p in report.problems), report.problems
+
+
 def test_hil_recover_cli(tmp_path):
     full = tmp_path / "run.mcap"
     _write_log(full, "zstd", 4096)

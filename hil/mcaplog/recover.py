@@ -153,6 +153,11 @@ class _Out:
 
     def channel(self, rec: S.ChannelRec) -> None:
         self.start("", "")
+        if rec.schema_id != 0 and rec.schema_id not in self.schemas:
+            # A schema precedes its channels; one not recovered (its record damaged: a flipped id, or cut off)
+            # leaves the channel undecodable by any reader, so it is left out and its messages are orphans.
+            self.report.problems.append(f"channel {rec.topic} left out: its schema {rec.schema_id} was not recovered")
+            return
         if rec.id not in self.channels:
             self.channels.add(rec.id)
             self.writer.register_channel(rec.topic, rec.encoding, rec.schema_id, rec.metadata, channel_id=rec.id)
