@@ -78,6 +78,12 @@ class Client:
                                 subs.append({"id": n, "channelId": c["id"]})
                             self.channels += len(subs)
                             await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                        elif d["op"] == "status" and (u := re.search(r"Unknown channel ID: (\d+)", d["message"])):
+                            # foxglove-sdk 0.30 may refuse a channel it has just advertised: ask again
+                            n += 1
+                            await asyncio.sleep(0.05)
+                            await ws.send(json.dumps({"op": "subscribe",
+                                                      "subscriptions": [{"id": n, "channelId": int(u.group(1))}]}))
                     elif m[0] == 1:
                         struct.unpack_from("<IQ", m, 1)
                         self.messages += 1
