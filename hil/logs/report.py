@@ -173,6 +173,17 @@ def _trajectory_plot(a: RunAnalysis, plt) -> bytes | None:
     return _fig_png(fig)
 
 
+def _log_histograms(ax, series: list[tuple[str, np.ndarray]], all_ns: np.ndarray) -> None:
+    """One step line per ``(label, values in ns)`` on shared log-spaced bins of ``all_ns``, both axes log."""
+    edges = histogram(all_ns / 1e9)[0]
+    for label, v_ns in series:
+        _, c = histogram(v_ns / 1e9, edges)
+        ax.step(edges[1:], np.maximum(c, 0.5), where="pre", lw=1, label=label)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_ylim(bottom=0.5)
+
+
 def _jitter_plot(a: RunAnalysis, plt) -> bytes | None:
     """Period-jitter histograms: the control frames (the headline) and the heartbeats, apart."""
     from matplotlib.ticker import FuncFormatter, NullFormatter
@@ -186,15 +197,9 @@ def _jitter_plot(a: RunAnalysis, plt) -> bytes | None:
     fig, axes = plt.subplots(1, len(panels), figsize=(9, 3.8), squeeze=False)
     titles = {"control": "control frames (1 ms): the headline", "heartbeat": "heartbeats (100 ms), apart"}
     for ax, (family, head) in zip(axes[0], panels):
-        allv = np.concatenate([pj.jitter_ns for pj in head]) / 1e9
-        edges = histogram(allv)[0]
-        for pj in sorted(head, key=lambda p: -p.frames)[:8]:
-            _, c = histogram(pj.jitter_ns / 1e9, edges)
-            ax.step(edges[1:], np.maximum(c, 0.5), where="pre", lw=1,
-                    label=f"{pj.key}: p99 {format_value('x_s', pj.jitter.p99_s)}")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_ylim(bottom=0.5)
+        _log_histograms(ax, [(f"{pj.key}: p99 {format_value('x_s', pj.jitter.p99_s)}", pj.jitter_ns)
+                             for pj in sorted(head, key=lambda p: -p.frames)[:8]],
+                        np.concatenate([pj.jitter_ns for pj in head]))
         ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("|gap - cycle time| [s]")
@@ -211,15 +216,8 @@ def _latency_plot(a: RunAnalysis, plt) -> bytes | None:
     if not nodes:
         return None
     fig, ax = plt.subplots(figsize=(9, 3.8))
-    allv = np.concatenate([t.latency_ns for t in nodes]) / 1e9
-    edges = histogram(allv)[0]
-    for t in nodes:
-        _, c = histogram(t.latency_ns / 1e9, edges)
-        ax.step(edges[1:], np.maximum(c, 0.5), where="pre", lw=1,
-                label=f"{t.node}: p99 {format_value('x_s', t.wake_latency.p99_s)}, {t.deadline_misses} misses")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_ylim(bottom=0.5)
+    _log_histograms(ax, [(f"{t.node}: p99 {format_value('x_s', t.wake_latency.p99_s)}, {t.deadline_misses} misses",
+                          t.latency_ns) for t in nodes], np.concatenate([t.latency_ns for t in nodes]))
     ax.set_xlabel("wake latency [s]")
     ax.set_ylabel("cycles")
     ax.set_title("node wake latency (/timing/<node>)")
