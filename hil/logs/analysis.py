@@ -41,23 +41,13 @@ from hil.logs.decode import DecodedLog, Decoder
 from hil.logs.jitter import PeriodJitter, match_delays, node_timing, period_jitter
 from hil.logs.loss import DIRECTIONS, SENDER_SEGMENT, FrameAccounting, account_frames
 from hil.logs.offline import SimComparison, offline_comparison
+from hil.logs.timebase import run_clock, unwrap_step
 from hil.rt.hostprobe import HostProbe, read_host_probe
 
 __all__ = ["SENDER_SEGMENT", "DIRECTIONS", "TrackingStats", "SimComparison", "RunAnalysis", "resolve_run",
            "analyse_run", "unwrap_step", "per_step", "rig_trace"]
 
 _FAILSAFE_STATE = 3  # NodeState.FAILSAFE
-
-
-def unwrap_step(step: np.ndarray, bits: int = 16) -> np.ndarray:
-    """Undo the ``2**bits`` wrap of a ``STEP`` signal (a step back by more than half the range is a wrap)."""
-    s = np.asarray(step, dtype=np.int64)
-    if s.size == 0:
-        return s
-    half = 1 << (bits - 1)
-    d = np.diff(s)
-    wraps = np.concatenate(([0], np.cumsum(d < -half) - np.cumsum(d > half)))
-    return s + wraps * (1 << bits)
 
 
 def per_step(steps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,7 +84,7 @@ class TrackingStats:
         ``TRACKING_STATE.E_Y`` on the plant's segment: the first frame of each of those steps.
     steer_rad : ndarray
     steer_t_s : ndarray
-        Receive time of the commands [s since the first frame].
+        Receive time of the commands in run time [s] (:mod:`hil.logs.timebase`).
     """
 
     max_abs_ey_m: float
@@ -132,6 +122,7 @@ class RunAnalysis:
     loops: dict = field(default_factory=dict)
     frames_accounting: FrameAccounting = field(default_factory=FrameAccounting)
     plan: object = field(default=None, repr=False)
+    clock: object = field(default=None, repr=False)  #: hil.logs.timebase.RunClock (the run-time axis)
     applied: object = field(default=None, repr=False)  #: hil.logs.applied.AppliedComparison (the replay)
     _metrics: object = field(default=None, repr=False, compare=False)
 
@@ -245,7 +236,7 @@ def _plan_of(scenario, outcome):
         return None, f"the run cannot be planned ({str(exc).splitlines()[0][:160]})"
 
 
-def _tracking(decoded, table, dt: float, t_first: int) -> TrackingStats | None:
+def _tracking(decoded, table, dt: float, clock) -> TrackingStats | None:
     """One ``e_y`` per plant step (the first frame of each) on the plant segment, the commands on the ECU's."""
     from hil.logs.metrics import tracking_metrics
 
@@ -259,7 +250,7 @@ def _tracking(decoded, table, dt: float, t_first: int) -> TrackingStats | None:
     steps, e_y = per_step(unwrap_step(step), e_y)
     steer = np.asarray(steer, dtype=float)
     m = tracking_metrics(e_y, steer, dt)
-    return TrackingStats(**m, steps=steps, e_y_m=e_y, steer_rad=steer, steer_t_s=(t_cmd - t_first) / 1e9)
+    return TrackingStats(**m, steps=steps, e_y_m=e_y, steer_rad=steer, steer_t_s=clock.of_ns(t_cmd))
 
 
 def _period_jitter(decoded, table) -> list[PeriodJitter]:
@@ -372,7 +363,8 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None, plan=None) 
         ts = decoded.messages.get("TRACKING_STATE")
         dt = ts.decoder.message.cycle_time / 1000.0 if ts is not None and ts.decoder.message.cycle_time else 1e-3
     delays = _delays(decoded, table)
-    tracking = _tracking(decoded, table, dt, t_first)
+    clock = run_clock(decoded, dt)
+    tracking = _tracking(decoded, table, dt, clock)
     sim = applied = None
     if simulate:
         sim, why = _simulate(plan, tracking, why)
@@ -390,7 +382,7 @@ def analyse_run(run, *, simulate: bool = True, dbc=None, table=None, plan=None) 
         frames=frames, duration_s=duration_s, dt_s=dt, messages=_period_jitter(decoded, table), nodes=timing,
         delays=delays, tracking=tracking, sim=sim, failsafe_events=_heartbeat_failsafes(decoded, table),
         host_probe=probe, summary_json=summary, notes=notes, decoded=decoded, counters=counters,
-        loops=_loops(counters, timing), frames_accounting=accounting, plan=plan, applied=applied,
+        loops=_loops(counters, timing), frames_accounting=accounting, plan=plan, clock=clock, applied=applied,
     )
 
 

@@ -243,11 +243,6 @@ def _traces(analysis) -> dict:
            "e_y_m": tr.e_y_m if tr else np.zeros(0)}
     if tr is not None:
         out.update(steer_t_s=tr.steer_t_s, steer_rad=tr.steer_rad)
-    _, out["pose_x_m"] = analysis.decoded.signal("VEHICLE_POSE", "X", "plant")
-    _, out["pose_y_m"] = analysis.decoded.signal("VEHICLE_POSE", "Y", "plant")
-    sim = analysis.sim
-    if sim is not None:
-        out["offline"] = (sim.e_y_sim_m, sim.e_y_quantized_m, sim.states, sim.steer_rad)
     return out
 
 
@@ -318,8 +313,7 @@ def summarize_run(outcome, *, plots: bool = True) -> dict:
     if plots:
         from hil.logs.run_report import write_run_report
 
-        plan = outcome.plan if outcome.plan is not None else _replan(outcome)
-        write_run_report(outcome.run_dir, summary, scenario=plan.scenario, path=plan.path)
+        write_run_report(outcome.run_dir, summary)
     return summary
 
 
