@@ -7,6 +7,7 @@ failing it (derivation in the test).
 
 from __future__ import annotations
 
+import time
 import uuid
 
 import can
@@ -125,7 +126,9 @@ def test_live_pacing_matches_the_log_gaps_within_a_probe_derived_tolerance(tmp_p
     try:
         probe = probe_host(rate_hz=1e9 / gap_ns, duration_s=0.3, clock=MonotonicClock(spin_s=REPLAY_SPIN_S))
         rep = Replayer(frames, tx)
+        wall0, mono0 = time.time(), time.monotonic()
         rep.run()
+        wall1, mono1 = time.time(), time.monotonic()
         got = []
         while (m := rx.recv(0)) is not None:
             got.append(m)
@@ -137,7 +140,10 @@ def test_live_pacing_matches_the_log_gaps_within_a_probe_derived_tolerance(tmp_p
     send = rep.recorder.computes_ns() / 1e9
     gap_err = np.diff([m.timestamp for m in got]) - gap_ns / 1e9
     explained = np.abs(gap_err - np.diff(e))
-    bound = np.maximum(send[1:], send[:-1]) + 2e-6
+    # plus however far CLOCK_REALTIME moved against CLOCK_MONOTONIC over the replay, measured (a slew
+    # or a step of the host's time service during the run; ~0 on a quiet host)
+    drift = abs((wall1 - wall0) - (mono1 - mono0))
+    bound = np.maximum(send[1:], send[:-1]) + 2e-6 + drift
     assert np.all(explained <= bound), (np.max(explained - bound), np.argmax(explained - bound))
     assert np.percentile(e, 10) <= probe.wake_latency.p90_s + 1e-3, (np.percentile(e, [10, 50]), probe.wake_latency.p90_s)
 

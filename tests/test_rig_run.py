@@ -312,12 +312,37 @@ def _pids(stderr: str) -> dict[str, int]:
     return {m.group(1): int(m.group(2)) for m in re.finditer(r"hil run: (\w+(?: \w+)?) pid (\d+)", stderr)}
 
 
+def _where(pid: int, marker: str) -> dict:
+    # state, kernel wait channel, scheduling class and the last lines of its log (if it has one in the run folder)
+    out = {}
+    for key, path in (("wchan", f"/proc/{pid}/wchan"), ("stat", f"/proc/{pid}/stat")):
+        try:
+            out[key] = Path(path).read_text()[-200:]
+        except OSError as exc:
+            out[key] = str(exc)
+    try:
+        out["sched"] = os.sched_getscheduler(pid)
+    except OSError:
+        pass
+    for log in Path(marker).glob("*/logs/*.log"):
+        out[log.name] = log.read_text(errors="replace")[-400:]
+    return out
+
+
 def _assert_no_strays(pids: dict, marker: str):
     # every process hil run announced is gone, and no process mentions this run's folder
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline and any(_proc_alive(p) for p in pids.values()):
         time.sleep(0.1)
-    assert not [n for n, p in pids.items() if _proc_alive(p)]
+    alive = {n: p for n, p in pids.items() if _proc_alive(p)}
+    if alive:  # say where each one was, then clean up, so one failure does not spoil the next tests
+        info = {n: _where(p, marker) for n, p in alive.items()}
+        for p in alive.values():
+            try:
+                os.kill(p, signal.SIGKILL)
+            except OSError:
+                pass
+        raise AssertionError(f"still running {time.monotonic() - deadline + 10:.1f} s after: {info}")
     strays = []
     for d in Path("/proc").iterdir():
         if d.name.isdigit():

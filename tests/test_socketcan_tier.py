@@ -10,7 +10,7 @@ where there is no SocketCAN, never inside the VM).
 
 The guest emulates its CPU (TCG): Python runs ~18x slower and every process spends 20-40 s
 importing numpy/scipy/cantools, so the tier starts few processes: two ``hil run`` invocations
-(lockstep, and real time at a reduced 10 Hz), each with its logger, gateway, plant and ECU
+(lockstep, and real time at a reduced 5 Hz), each with its logger, gateway, plant and ECU
 processes, called in this pytest process (the orchestrator is ``hil.cli.main.main``, the real
 CLI); everything else drives the node objects in-process over SocketCAN, and can-utils'
 ``candump``/``canplayer``/``cansend`` are C programs. docs/socketcan.md has the measured
@@ -24,7 +24,7 @@ Claims (one per test):
   and counted by the plant (three in a row latch its fail-safe);
 * lockstep over SocketCAN in the VM gives the same ``e_y`` trace, bit for bit, as the offline
   simulation with the DBC quantizers and as lockstep on the embedded bus;
-* a real-time run at 10 Hz completes on the emulated CPU (every step, no fail-safe, no frame lost);
+* a real-time run at 5 Hz completes on the emulated CPU (every step, no fail-safe, no frame lost);
 * the gateway process delays frames between the segments by the configured constant delay,
   measured from kernel stamps: never early, and late by less than one period for most frames;
 * ``candump -L`` of a rig run decodes with ``hil decode`` to exactly the MCAP's values, with the
@@ -102,20 +102,21 @@ duration_s = 1.5
 stall_timeout_s = 60.0
 """
 
-#: Real-time scenario at a rate the emulated CPU sustains: 10 Hz. Measured in the guest (per-process
+#: Real-time scenario at a rate the emulated CPU sustains: 5 Hz. Measured in the guest (per-process
 #: CPU from /proc, docs/socketcan.md): the logger, gateway, plant, ECU and this orchestrator
-#: together need ~0.4 emulated CPUs idle plus ~0.08 CPU-seconds per 10 ms-frame step, so 25 Hz
-#: saturated the guest's two CPUs (the plant fell 0.1-0.4 s behind and the loop diverged) and
-#: 50 Hz more so, while 10 Hz keeps it ~60 % busy with no deadline miss. At 10 Hz the rig's
-#: controllers (designed for 1 kHz) are unstable at 10 m/s; the Smith predictor, whose known delay is
-#: the gateway's round trip, is stable at 5 m/s with one period (0.1 s) each way (max |e_y| 0.14 m
-#: offline over the lane change, < 1.1 m with 0.5 s of extra delay jitter). The timeouts follow
-#: docs/rig.md's rule (delay spread + one period) plus the guest's pauses: 1 s covers the 0.2-0.8 s
-#: stalls measured in the VM under host load; the 5 s start-up covers a freshly started process
-#: paging its code in over 9p.
+#: together need ~0.4 emulated CPUs idle plus a cost per step that grew with the rig (ACTUATOR_STATE,
+#: TRACKING_AUX, authenticated RIG_CONTROL: ~22 ms of node steps per step in the guest, in one
+#: process); 25 Hz saturated the guest's two CPUs, and 10 Hz, which kept it ~60 % busy in the first
+#: round, now fell behind step by step (plant lateness growing to 7 s over the run, CI and here).
+#: At 5 Hz the rig's controllers (designed for 1 kHz) are unstable at 10 m/s; the Smith predictor,
+#: whose known delay is the gateway's round trip, is stable at 5 m/s with one period (0.2 s) each
+#: way (max |e_y| 0.35 m offline over the lane change). The timeouts follow docs/rig.md's rule
+#: (delay spread + one period) plus the guest's pauses: 1 s covers the 0.2-0.8 s stalls measured
+#: in the VM under host load; the 5 s start-up covers a freshly started process paging its code in
+#: over 9p.
 REALTIME_TOML = """\
 name = "socketcan_realtime"
-description = "SocketCAN tier: short lane change at 5 m/s, Smith predictor at 10 Hz, 0.1 s delay each way, real time"
+description = "SocketCAN tier: short lane change at 5 m/s, Smith predictor at 5 Hz, 0.2 s delay each way, real time"
 settle_s = 0.0
 
 [path]
@@ -127,11 +128,11 @@ speed_mps = 5.0
 
 [controller]
 name = "smith"
-rate_hz = 10.0
+rate_hz = 5.0
 
 [delay]
-fwd_s = 0.1
-back_s = 0.1
+fwd_s = 0.2
+back_s = 0.2
 
 [rig]
 clock = "realtime"
@@ -301,6 +302,56 @@ def _decode_csv(log: Path, out: Path) -> dict[str, list[list[str]]]:
     return by_segment
 
 
+#: A freeze probe's loop: sleep 10 ms at SCHED_FIFO 99 and keep the longest oversleep [s] (pure Python,
+#: no imports beyond the standard library, so it starts in a second under emulation).
+_FREEZE_PROBE = """
+import json, os, signal, sys, time
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(99))
+except (OSError, AttributeError):
+    pass
+stop = []
+signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+worst, late, n = 0.0, [], 0
+print("ready", flush=True)
+while not stop:
+    t = time.monotonic()
+    time.sleep(0.01)
+    over = time.monotonic() - t - 0.01
+    n += 1
+    worst = max(worst, over)
+    if over > 0.05:
+        late.append(round(over, 3))
+json.dump({"cycles": n, "oversleep_max_s": worst, "oversleeps_over_50ms_s": late[:50]}, open(sys.argv[1], "w"))
+"""
+
+
+class FreezeProbe:
+    """Measures, during a block, how long the guest as a whole stood still (context manager).
+
+    A loop at SCHED_FIFO 99 sleeping 10 ms wakes within a few ms however busy the rig keeps the
+    guest's CPUs (it preempts every node); an oversleep of tenths of seconds means the whole VM
+    did not run -- the host did not give qemu its CPUs -- which no rig could ride out. The rig's
+    real-time checks hold for a run the host did not freeze; :func:`realtime_run` repeats a frozen
+    run and the checks print what the probe saw.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.result: dict = {}
+
+    def __enter__(self) -> "FreezeProbe":
+        self.proc = subprocess.Popen([sys.executable, "-c", _FREEZE_PROBE, str(self.path)], stdout=subprocess.PIPE,
+                                     text=True)
+        assert self.proc.stdout.readline().strip() == "ready"
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(30)
+        self.result = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+
 # --------------------------------------------------------------------------- fixtures
 
 
@@ -329,16 +380,30 @@ def lockstep_run(work, scenarios) -> dict:
     return {"code": code, "run_dir": run_dir, "mcap": run_dir / "run.mcap", "candump": dump, "wall_s": wall}
 
 
+#: The guest may not stand still longer than this during the real-time run [s]: half a period, the
+#: lateness the checks allow (docs/socketcan.md). Runs the host froze longer are repeated, at most
+#: REALTIME_ATTEMPTS times in all.
+FREEZE_LIMIT_S = 0.1
+REALTIME_ATTEMPTS = 3
+
+
 @pytest.fixture(scope="module")
 def realtime_run(work, scenarios) -> dict:
-    """``hil run --bus socketcan`` in real time at 10 Hz with ``candump -L vcan0 vcan1`` alongside."""
-    dump = work / "realtime.candump.log"
-    with Candump(dump):
-        code, run_dir, wall = hil_run(scenarios["realtime"], work / "runs", bus="socketcan")
-    print(f"\nhil run real time (10 Hz) over SocketCAN: {wall:.1f} s wall, exit {code}")
+    """``hil run --bus socketcan`` in real time at 5 Hz with ``candump -L vcan0 vcan1`` and a freeze probe alongside."""
+    attempts = []
+    for attempt in range(REALTIME_ATTEMPTS):
+        dump = work / f"realtime.candump{attempt}.log"
+        with Candump(dump), FreezeProbe(work / f"freeze{attempt}.json") as probe:
+            code, run_dir, wall = hil_run(scenarios["realtime"], work / f"runs{attempt}", bus="socketcan")
+        froze = probe.result.get("oversleep_max_s", 0.0)
+        attempts.append(round(froze, 3))
+        print(f"\nhil run real time (5 Hz) over SocketCAN, attempt {attempt + 1}: {wall:.1f} s wall, exit {code}; "
+              f"the guest stood still for up to {froze:.3f} s (freeze probe: {probe.result})")
+        if froze <= FREEZE_LIMIT_S:
+            break
     summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else {}
     return {"code": code, "run_dir": run_dir, "mcap": run_dir / "run.mcap", "candump": dump, "wall_s": wall,
-            "summary": summary}
+            "summary": summary, "guest_froze_s": attempts}
 
 
 # --------------------------------------------------------------------------- node objects in-process
@@ -610,7 +675,7 @@ def test_canplayer_replay_of_exported_segments_drives_a_plant_and_an_ecu_to_the_
 # --------------------------------------------------------------------------- real time at a reduced rate
 
 
-def test_a_realtime_run_at_10_hz_completes_on_the_emulated_cpu(realtime_run, scenarios):
+def test_a_realtime_run_at_5_hz_completes_on_the_emulated_cpu(realtime_run, scenarios):
     # "Completes at a rate the emulated CPU sustains": every step, no fail-safe, no frame lost, and
     # the loop keeps up. The plant's loop releases step k at t0 + k dt (absolute deadlines) and its
     # TRACKING_STATE(k) is stamped at t0 + k dt + l_k, l_k >= 0 its wake-up and compute latency, so
@@ -637,9 +702,14 @@ def test_a_realtime_run_at_10_hz_completes_on_the_emulated_cpu(realtime_run, sce
     period = np.median(np.diff(t))
     assert np.median(late) < 0.5 * sc.dt_s, (np.median(late), late.max())
     assert 0.5 * sc.dt_s <= period <= 1.5 * sc.dt_s, period
-    print(f"\nreal time 10 Hz in the guest: median period {1e3 * period:.2f} ms, lateness beyond the least "
+    # Whatever the guest's timing did, the rig computed what its own objects compute when replayed
+    # through the inputs the log says each step applied (hil.logs.applied): the oracle under any load.
+    off = s["offline_applied"]
+    assert off["steps_compared"] == n and off["ey_diff_max_m"] <= 1e-9, off
+    print(f"\nreal time 5 Hz in the guest: median period {1e3 * period:.2f} ms, lateness beyond the least "
           f"late step p50 {1e3 * np.median(late):.1f} ms, max {1e3 * late.max():.1f} ms, deadline misses "
-          f"{s['deadline_misses']}, max |e_y| {s['max_abs_ey_m']:.3f} m, wall {r['wall_s']:.0f} s")
+          f"{s['deadline_misses']}, max |e_y| {s['max_abs_ey_m']:.3f} m, wall {r['wall_s']:.0f} s; the guest stood "
+          f"still for up to {r['guest_froze_s']} s (per attempt)")
 
 
 def test_the_gateway_process_bridges_the_segments_with_the_configured_constant_delay(realtime_run, scenarios):
