@@ -160,3 +160,28 @@ def test_a_killed_sweep_resumes_where_it_stopped_and_loses_no_finished_run(tmp_p
         assert (out / "chunks" / name).read_bytes() == data
     whole = run_sweep(parse_sweep(doc, source=str(file)), tmp_path / "whole", workers=1)
     assert read_table(out / "results.parquet") == whole.rows
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "rig" / "sweeps").glob("*.toml")))
+def test_every_shipped_sweep_file_validates_every_run(name):
+    spec = load_sweep(ROOT / "rig" / "sweeps" / name)
+    from hil.sweep.spec import check_runnable
+
+    assert len(check_runnable(spec)) == spec.n_runs > 0
+
+
+def test_the_mismatch_map_shows_the_paper_controller_s_offset_and_the_predictor_without_one():
+    # Claim (docs/robustness.md): with the plant's C_f 20 % off the model the modified CDOB ends off
+    # the path (its loop is closed around the nominal model), the filtered Smith predictor ends on it.
+    # Corners of rig/sweeps/slc_mismatch.toml, run as scenarios; "on the path" = below 1 mm, three
+    # orders under the modified CDOB's offset (0.22-0.28 m) and far above the predictor's (< 1e-5 m).
+    spec = load_sweep(ROOT / "rig" / "sweeps" / "slc_mismatch.toml")
+    corners = [v for v in spec.values() if v[1] == 0.1 and v[2] in (156000.0, 234000.0)
+               and v[0] in ("cdob_pid", "fsp_pid")]
+    assert len(corners) == 4
+    for v in corners:
+        end = simulate_scenario(parse_scenario(spec.scenario_dict(v))).metrics[0].as_dict()["e_y_end_m"]
+        if v[0] == "cdob_pid":
+            assert abs(end) > 0.1, (v, end)
+        else:
+            assert abs(end) < 1e-3, (v, end)
