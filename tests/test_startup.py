@@ -1,4 +1,4 @@
-"""Start-up imports only what it uses: `hil --help` needs neither scipy nor matplotlib; no node imports matplotlib."""
+"""Start-up imports only what it uses: `hil --help` needs neither scipy, matplotlib nor python-can; no node imports matplotlib."""
 
 import subprocess
 import sys
@@ -26,6 +26,7 @@ def test_hil_help_imports_neither_scipy_nor_matplotlib():
     names = imported(["hil.cli.main", "--help"], stdout=out)
     assert "sweep" in out[0] and "design" in out[0]  # every subcommand's parser was built
     assert not {n for n in names if n.split(".")[0] in ("scipy", "matplotlib")}
+    assert "can" not in names  # python-can (0.1-0.2 s) is for the commands that open a bus
 
 
 @pytest.mark.parametrize("node", ["plant", "ecu", "gateway", "log"])

@@ -29,13 +29,15 @@ import threading
 import time
 from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
-
-import can
+from typing import TYPE_CHECKING
 
 from hil.errors import ConfigError
 from hil.rt.clock import RECOMMENDED_SPIN_S, seconds_to_ns
 from hil.rt.setup import configure_realtime
 from hil.run.children import PARENT_PID_ENV
+
+if TYPE_CHECKING:  # python-can costs ~0.1-0.2 s to import; `hil --help` and `hil sim` reach this module
+    import can
 
 __all__ = ["ECU_PHASE", "PARENT_PID_ENV", "STOP_SIGNALS", "RealtimeOptions", "install_stop_handlers",
            "die_with_parent", "announce_ready", "announce_done", "setup_realtime", "aligned_start_s", "write_stats",
