@@ -146,6 +146,22 @@ def plan_rig(options: RunOptions):
 # --------------------------------------------------------------------------- 3. supervise
 
 
+#: After a node's death, how much longer than its grace the run waits for a fail-safe to show on the bus [s]:
+#: the dead node's last frames and the survivors' heartbeats can queue behind a loaded host for tenths of a
+#: second (a CI run under a CPU hog stopped the rig 60 ms after the dead ECU's last command reached the plant,
+#: before the plant's command timeout could latch).
+CRASH_FAILSAFE_WAIT_S = 5.0
+
+
+def _ends_now(now: float, end_at: float | None, verdict: "_Verdict", rig: Rig) -> bool:
+    """Whether the run ends at ``now``: ``end_at`` passed and, after a node's death, a fail-safe is seen (or waited for long enough)."""
+    if end_at is None or now < end_at:
+        return False
+    waiting = (verdict.crashed in NODES and not rig.monitor.failsafe and not rig.bus_lost
+               and now < end_at + CRASH_FAILSAFE_WAIT_S)
+    return not waiting
+
+
 def _crash_grace_s(options: RunOptions, plan) -> float:
     """After a death, long enough for the plant's fail-safe to latch and be logged.
 
@@ -204,10 +220,13 @@ def supervise(rig: Rig, options: RunOptions, stop: _StopSignals) -> _Verdict:
     limit_s = plan.duration_s * (1.0 if plan.clock == "realtime" else 50.0) + plan.startup_s + 30.0
     end_at, last_shown = None, 0.0
     while True:
+        if _poll_monitor(rig, verdict, time.monotonic() - rig.t_start):
+            break
+        # the clock read after the poll: draining a backlog of frames can take a second on a loaded host,
+        # and a death seen after it must get its whole grace (CI under a hog ended a run 60 ms after the
+        # dead ECU's last command, the grace counted from a clock read before the poll)
         now = time.monotonic()
         t = now - rig.t_start
-        if _poll_monitor(rig, verdict, t):
-            break
         if _watch_processes(rig, verdict, t) and end_at is None:
             end_at = now + _crash_grace_s(options, plan)
         if stop.flag:
@@ -217,7 +236,7 @@ def supervise(rig: Rig, options: RunOptions, stop: _StopSignals) -> _Verdict:
             break  # the nodes stop by themselves after the run's steps and say "done"
         if monitor.failsafe and end_at is None:
             end_at = now + options.failsafe_grace_s
-        if end_at is not None and now >= end_at:
+        if _ends_now(now, end_at, verdict, rig):
             break
         if t > limit_s or (monitor.step < 0 and t > plan.startup_s + 10.0 and verdict.crashed is None):
             verdict.status = RunStatus.STALLED
