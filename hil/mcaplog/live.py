@@ -242,30 +242,12 @@ class FeedReceiver:
     """
 
     def __init__(self, address: str = "127.0.0.1:0", *, rcvbuf_bytes: int = 8 << 20) -> None:
-        import os
+        from hil.mcaplog.dgram import bind_dgram
 
         sock, sockaddr = _open_dgram(address)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf_bytes))
-        except OSError:
-            pass
-        self._unix_path = sockaddr if sock.family == socket.AF_UNIX else None
-        try:
-            if self._unix_path:
-                try:
-                    os.unlink(self._unix_path)
-                except FileNotFoundError:
-                    pass
-            sock.bind(sockaddr)
-        except OSError as exc:
-            sock.close()
-            raise ConfigError(f"cannot bind the live feed at {address}: {exc}") from exc
+        self._unix_path, self.address = bind_dgram(sock, sockaddr, rcvbuf_bytes=rcvbuf_bytes, what="live feed",
+                                                   address=address)
         self._sock = sock
-        if self._unix_path:
-            self.address = f"unix:{self._unix_path}"
-        else:
-            host, port = sock.getsockname()[:2]
-            self.address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
         self.malformed = 0
         self.datagrams = 0
 
@@ -289,13 +271,7 @@ class FeedReceiver:
 
     def close(self) -> None:
         """Close (and for a Unix socket, remove) the socket. Idempotent."""
-        import os
+        from hil.mcaplog.dgram import close_dgram
 
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-            if self._unix_path:
-                try:
-                    os.unlink(self._unix_path)
-                except OSError:
-                    pass
+        close_dgram(self._sock, self._unix_path)
+        self._sock = None

@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from hil.errors import ConfigError
+from hil.mcaplog.dgram import bind_dgram, close_dgram
 
 __all__ = ["TIMING_ADDRESS_ENV", "MAX_BATCH_CYCLES", "TimingBatch", "TimingSink", "TimingReceiver"]
 
@@ -355,28 +356,10 @@ class TimingReceiver:
 
     def __init__(self, address: str = "127.0.0.1:0", *, rcvbuf_bytes: int = 4 << 20) -> None:
         sock, sockaddr = _open_dgram(address)
-        self._unix_path = sockaddr if sock.family == socket.AF_UNIX else None
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf_bytes))
-        except OSError:
-            pass
-        try:
-            if self._unix_path:
-                try:
-                    os.unlink(self._unix_path)
-                except FileNotFoundError:
-                    pass
-            sock.bind(sockaddr)
-        except OSError as exc:
-            sock.close()
-            raise ConfigError(f"cannot bind the timing socket at {address}: {exc}") from exc
+        self._unix_path, self.address = bind_dgram(sock, sockaddr, rcvbuf_bytes=rcvbuf_bytes, what="timing socket",
+                                                   address=address)
         sock.setblocking(False)
         self._sock = sock
-        if self._unix_path:
-            self.address = f"unix:{self._unix_path}"
-        else:
-            host, port = sock.getsockname()[:2]
-            self.address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
         self.received = 0
         self.malformed = 0
         self.lost = 0
@@ -414,14 +397,8 @@ class TimingReceiver:
 
     def close(self) -> None:
         """Close (and for a Unix socket, remove) the socket. Idempotent."""
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-            if self._unix_path:
-                try:
-                    os.unlink(self._unix_path)
-                except OSError:
-                    pass
+        close_dgram(self._sock, self._unix_path)
+        self._sock = None
 
     def __enter__(self) -> "TimingReceiver":
         return self
