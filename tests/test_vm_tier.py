@@ -29,6 +29,8 @@ from pathlib import Path
 
 import pytest
 
+import test_socketcan_tier
+
 REPO = Path(__file__).resolve().parents[1]
 RIG_VM = REPO / "rig" / "vm"
 TIER = "tests/test_socketcan_tier.py"
@@ -132,3 +134,22 @@ def test_the_socketcan_tier_runs_and_passes_inside_rig_vm(vm_ready, tmp_path):
           f"embedded reference on the host {t_ref:.1f} s; load average {os.getloadavg()[0]:.1f}")
     for name, s in timings["inner_tests_s"].items():
         print(f"  {s:7.1f} s  {name}")
+
+
+@pytest.mark.parametrize("period_s", test_socketcan_tier.REALTIME_PERIODS_S)
+def test_the_tiers_realtime_scenario_is_stable_offline_at_each_period_it_may_run_at(period_s, tmp_path):
+    # The guest picks its real-time period from REALTIME_PERIODS_S by a step cost measured in the
+    # session; whichever it picks, the loop it runs (with the DBC's quantization, as on the bus) must
+    # not diverge and stay within a third of the path's 1.5 m lateral offset (offline 0.35-0.40 m;
+    # at 0.2 s the quantized loop settles into a small limit cycle; periods of 0.25-0.6 s diverge
+    # and so are not on the ladder). Runs here, on the host, where the tier is skipped.
+    from hil.scenario import load_scenario
+    from hil.sim.scenario_run import simulate_scenario
+
+    tier = test_socketcan_tier
+    f = tmp_path / "rt.toml"
+    f.write_text(tier.realtime_toml(period_s), encoding="utf-8")
+    sc = load_scenario(f)
+    assert abs(sc.dt_s - period_s) <= 1e-12 * period_s
+    m = simulate_scenario(sc, quantized=True).metrics[0]
+    assert m.verdict in ("stable", "limit_cycle") and m.max_abs_ey_m < 1.5 / 3, m
