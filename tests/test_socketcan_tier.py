@@ -268,7 +268,8 @@ class Candump:
 
     Line-buffered (``stdbuf -oL``) so the start can be confirmed: a marker frame with an ID the
     DBC lacks (the rig's decoders count it as unknown and leave it out) is sent on every interface
-    and awaited in the file before the block runs. SIGINT at the end lets candump exit cleanly.
+    and awaited in the file before the block runs, and an end marker after it, so every frame the
+    block caused is in the file. SIGINT at the end lets candump exit cleanly.
     """
 
     MARKER_ID = 0x7A5
@@ -296,6 +297,18 @@ class Candump:
         return self
 
     def __exit__(self, *exc) -> None:
+        # An end marker on every interface, awaited in the file, before SIGINT: candump reads each
+        # interface's frames in order, so once it wrote the marker it wrote every frame before it.
+        # (Under a CPU hog on the host, candump stopped at once missed the last 8 of 150 replayed
+        # frames, still queued in its sockets.)
+        t_end = time.monotonic() + 30.0
+        pending = set(self.interfaces) if self.proc.poll() is None else set()
+        for ifc in pending:
+            subprocess.run(["cansend", ifc, f"{self.MARKER_ID:03X}#01"], check=False)
+        while pending and time.monotonic() < t_end and self.proc.poll() is None:
+            time.sleep(0.1)
+            text = self.path.read_text(encoding="ascii")
+            pending = {ifc for ifc in pending if f" {ifc} {self.MARKER_ID:03X}#01" not in text}
         self.proc.send_signal(signal.SIGINT)
         try:
             self.proc.wait(10)
