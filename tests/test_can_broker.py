@@ -270,3 +270,16 @@ def test_broker_death_is_one_bus_error_for_the_clients():
                                     check=False, bitrate_switch=True))
             finally:
                 b2.shutdown()
+
+
+def test_a_broker_killed_is_seen_to_have_exited_and_a_running_one_is_not():
+    # hil run names the broker, not "the bus", when the bus is lost and the broker's process exits
+    # within the wait: a client sees its sockets close before the parent can reap it.
+    import signal
+
+    with EmbeddedBusServer() as server:
+        t0 = time.monotonic()
+        assert not server.exited_within(0.2)
+        assert time.monotonic() - t0 >= 0.2
+        os.kill(server.pid, signal.SIGKILL)
+        assert server.exited_within(30.0) and not server.running

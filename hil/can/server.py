@@ -98,6 +98,24 @@ class EmbeddedBusServer:
             return self._proc.poll() is None
         return self._thread is not None and self._thread.is_alive()
 
+    def exited_within(self, timeout_s: float) -> bool:
+        """Whether the broker has stopped, waiting up to ``timeout_s`` [s] for it to.
+
+        A client sees the broker's sockets close while its process is still exiting (the kernel
+        closes a dying process's descriptors before its parent can reap it), so "the bus was lost"
+        is followed by "the broker exited" a moment later, longer on a loaded host.
+        """
+        if self._proc is not None:
+            try:
+                self._proc.wait(timeout=max(0.0, timeout_s))
+            except subprocess.TimeoutExpired:
+                return False
+            return True
+        if self._thread is not None:
+            self._thread.join(max(0.0, timeout_s))
+            return not self._thread.is_alive()
+        return True
+
     def wait_ready(self, timeout_s: float | None = None) -> bool:
         """Block until the broker accepts connections; ``False`` on timeout."""
         return self._ready.wait(self.ready_timeout_s if timeout_s is None else timeout_s)

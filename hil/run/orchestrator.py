@@ -151,6 +151,10 @@ def plan_rig(options: RunOptions):
 #: second (a CI run under a CPU hog stopped the rig 60 ms after the dead ECU's last command reached the plant,
 #: before the plant's command timeout could latch).
 CRASH_FAILSAFE_WAIT_S = 5.0
+#: When the bus is lost, how long the run waits for the broker's process to have exited before it
+#: blames the bus rather than the broker [s]: the broker's sockets close before its exit can be reaped
+#: (a CI run under a CPU hog saw the lost bus first and named the bus).
+BROKER_EXIT_WAIT_S = 2.0
 
 
 def _ends_now(now: float, end_at: float | None, verdict: "_Verdict", rig: Rig) -> bool:
@@ -203,7 +207,7 @@ def _poll_monitor(rig: Rig, verdict: _Verdict, t: float) -> bool:
         return False
     except BusError as exc:
         rig.bus_lost = True
-        broker_dead = rig.server is not None and not rig.server.running
+        broker_dead = rig.server is not None and rig.server.exited_within(BROKER_EXIT_WAIT_S)
         verdict.crash(BROKER if broker_dead else "bus", t, None)
         if not broker_dead and verdict.crashed == "bus":
             verdict.message = str(exc)
