@@ -273,6 +273,11 @@ class Candump:
     """
 
     MARKER_ID = 0x7A5
+    #: Receive buffer of candump's sockets (``-r``; SO_RCVBUFFORCE as root, as in the guest), like the
+    #: nodes' sockets in these tests: with the default (~200 kB, a few hundred frames) candump, which
+    #: is not real-time, lost 86 of 150 replayed TRACKING_STATE frames mid-run under a host CPU hog
+    #: while the nodes, with 4 MiB, lost none.
+    RCVBUF_BYTES = 1 << 22
 
     def __init__(self, path: Path, interfaces=("vcan0", "vcan1")) -> None:
         self.path = Path(path)
@@ -280,7 +285,7 @@ class Candump:
 
     def __enter__(self) -> "Candump":
         self._fh = open(self.path, "w", encoding="ascii")
-        argv = ["candump", "-L", *self.interfaces]
+        argv = ["candump", "-L", "-r", str(self.RCVBUF_BYTES), *self.interfaces]
         if shutil.which("stdbuf"):
             argv = ["stdbuf", "-oL", *argv]
         self.proc = subprocess.Popen(argv, stdout=self._fh, stderr=subprocess.PIPE)
