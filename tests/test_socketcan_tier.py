@@ -106,15 +106,14 @@ stall_timeout_s = 60.0
 #: Real-time scenario at a rate the emulated CPU sustains. Measured in the guest (per-process CPU
 #: from /proc, docs/socketcan.md): the logger, gateway, plant, ECU and this orchestrator together
 #: need ~0.4 emulated CPUs idle plus a cost per step that grew with the rig (ACTUATOR_STATE,
-#: TRACKING_AUX, authenticated RIG_CONTROL: ~22 ms of node steps per step in the guest, in one
-#: process); 25 Hz saturated the guest's two CPUs, 10 Hz now falls behind step by step, 5 Hz keeps up
-#: on a host that leaves qemu its two cores, and under a CPU hog on the host the guest runs several
+#: TRACKING_AUX, authenticated RIG_CONTROL); 25 Hz saturated the guest's two CPUs, 10 Hz now falls
+#: behind step by step, 5 Hz keeps up on a host that leaves qemu its two cores, and under a CPU hog on the host the guest runs several
 #: times slower. So the period is not fixed: :func:`realtime_run` measures the step cost in the same
 #: guest session (:func:`step_cost_s`) and starts from the shortest of :data:`REALTIME_PERIODS_S` that
 #: it allows. At these rates the rig's controllers (designed for 1 kHz) are unstable at 10 m/s; the
 #: Smith predictor, whose known delay is the gateway's round trip, at 1 m per step with 0.2 s each way
-#: is stable at each period of the ladder (offline max |e_y| 0.35-0.40 m; between 0.25 and 0.6 s it
-#: is not). The timeouts follow docs/rig.md's rule (delay spread + one period) plus the guest's
+#: stays bounded at each period of the ladder (offline max |e_y| 0.35-0.40 m with the DBC's
+#: quantization, a small limit cycle at 0.2 s; between 0.25 and 0.6 s it diverges). The timeouts follow docs/rig.md's rule (delay spread + one period) plus the guest's
 #: pauses: 5 periods (1 s at 5 Hz) covers the 0.2-0.8 s stalls measured in the VM under host load;
 #: the start-up allows at least 5 s for a freshly started process paging its code in over 9p.
 REALTIME_PERIODS_S = (0.2, 0.8, 1.6, 3.2)
@@ -159,8 +158,6 @@ startup_timeout_s = {startup_s!r}
 """
 
 
-REALTIME_TOML = realtime_toml(REALTIME_PERIODS_S[0])
-
 #: Rig processes need 30-110 s to start in the guest (imports under emulation; measured), far
 #: beyond hil run's 60 s default; the outer rig/vm --timeout bounds the whole tier anyway.
 READY_TIMEOUT_S = 600.0
@@ -175,10 +172,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def write_scenarios(folder: Path) -> dict[str, Path]:
-    """Write the tier's scenario files into ``folder``; ``{"lockstep": path, "realtime": path}``."""
+    """Write the tier's lockstep scenario into ``folder``; ``{"lockstep": path}`` (the real-time one is
+    written per attempt by :func:`realtime_run`, at the period it runs at)."""
     folder.mkdir(parents=True, exist_ok=True)
     out = {}
-    for kind, text in (("lockstep", LOCKSTEP_TOML), ("realtime", REALTIME_TOML)):
+    for kind, text in (("lockstep", LOCKSTEP_TOML),):
         out[kind] = folder / f"socketcan_{kind}.toml"
         out[kind].write_text(text, encoding="utf-8")
     return out
@@ -812,7 +810,8 @@ def test_a_realtime_run_completes_at_a_rate_the_emulated_cpu_sustains(realtime_r
     off = s["offline_applied"]
     assert off["steps_compared"] == n and off["ey_diff_max_m"] <= 1e-9, off
     print(f"\nreal time at {sc.dt_s:g} s per step in the guest (step cost {1e3 * r['step_cost_s']:.1f} ms): "
-          f"median period {1e3 * period:.2f} ms, lateness beyond the least late step p50 {1e3 * np.median(late):.1f} ms, max {1e3 * late.max():.1f} ms, deadline misses "
+          f"median period {1e3 * period:.2f} ms, lateness beyond the least late step p50 "
+          f"{1e3 * np.median(late):.1f} ms, max {1e3 * late.max():.1f} ms, deadline misses "
           f"{s['deadline_misses']}, max |e_y| {s['max_abs_ey_m']:.3f} m, wall {r['wall_s']:.0f} s; attempts "
           f"(period, freeze probe, kept up): {r['attempts']}")
 

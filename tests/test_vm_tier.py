@@ -95,8 +95,7 @@ def summary_counts(stdout: str) -> dict[str, int]:
 
 @pytest.mark.vm
 def test_the_socketcan_tier_runs_and_passes_inside_rig_vm(vm_ready, tmp_path):
-    import test_socketcan_tier as tier
-
+    tier = test_socketcan_tier
     expected = collect_tier()
     assert len(expected) >= 8, expected  # the tier's tests (one parametrized twice), not an empty file
 
