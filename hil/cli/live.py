@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
-import threading
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -35,11 +33,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil.mcaplog.live import FeedReceiver
+    from hil.rt.stop import install_stop_handlers
     from hil.run.live import LiveServer
 
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
-        signal.signal(sig, lambda signum, frame: stop.set())
+    stop = install_stop_handlers()
     if args.nice:
         try:
             os.nice(args.nice)

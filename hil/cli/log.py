@@ -18,12 +18,11 @@ arguments. Layout: docs/mcap.md.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from hil.errors import BusError, ConfigError
+from hil.rt.stop import install_stop_handlers
 
 #: Segments logged when no --bus is given: the rig's topology (docs/mcap.md).
 DEFAULT_BUSES = ("ecu=auto:vcan0", "plant=auto:vcan1")
@@ -124,13 +123,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--priority must be 1..99, got {args.priority}")
     specs = parse_buses(args.bus)
     metadata = read_metadata(args.metadata)
-    stop = threading.Event()
-
-    def on_signal(signum, frame) -> None:
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
-        signal.signal(sig, on_signal)
+    stop = install_stop_handlers()  # a lock-free flag: a burst of signals never deadlocks the logger's wait
     if args.rt:  # before the receive threads start: they inherit the policy
         from hil.rt.setup import configure_realtime
 

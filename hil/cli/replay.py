@@ -19,10 +19,10 @@ import argparse
 import json
 import signal
 import sys
-import threading
 from pathlib import Path
 
 from hil.errors import ConfigError
+from hil.rt.stop import StopFlag
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -117,8 +117,8 @@ def run(args: argparse.Namespace) -> int:
         else:
             for seg, spec in per.items():
                 buses[seg] = open_bus(spec)
-        stop = threading.Event()
-        old = signal.signal(signal.SIGINT, lambda *_: stop.set())
+        stop = StopFlag()
+        old = signal.signal(signal.SIGINT, stop.on_signal)
         rt = None
         try:
             replayer = Replayer(frames, buses, rate=args.rate, clock=MonotonicClock(spin_s=spin_s))

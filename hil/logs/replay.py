@@ -33,7 +33,6 @@ otherwise send to the *recorded* interface) and the timestamp left to the bus.
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -42,6 +41,7 @@ import numpy as np
 
 from hil.errors import BusError, ConfigError
 from hil.rt.clock import Clock, MonotonicClock
+from hil.rt.loop import StopEvent
 from hil.rt.stats import CycleRecorder, Distribution
 
 __all__ = ["REPLAY_SPIN_S", "ReplayFrame", "ReplayReport", "Replayer", "frames_for_replay"]
@@ -206,7 +206,7 @@ class Replayer:
         except KeyError:
             raise ConfigError(f"no bus for segment {key!r}") from None
 
-    def run(self, *, loops: int = 1, stop_event: threading.Event | None = None,
+    def run(self, *, loops: int = 1, stop_event: StopEvent | None = None,
             progress: Callable[[int, int], None] | None = None) -> ReplayReport:
         """Replay ``loops`` passes (0: until ``stop_event`` is set).
 
@@ -214,8 +214,8 @@ class Replayer:
         ----------
         loops : int
             Passes over the frames; 0 repeats until ``stop_event``.
-        stop_event : threading.Event, optional
-            Ends the replay between two frames.
+        stop_event : StopEvent, optional
+            Anything with ``is_set()`` (:class:`hil.rt.stop.StopFlag`); ends the replay between two frames.
         progress : callable, optional
             Called as ``progress(frames_sent, total)`` every 1000 frames (``total`` 0 if endless).
 

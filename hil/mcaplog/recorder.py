@@ -31,6 +31,7 @@ import can
 from hil.errors import ConfigError
 from hil.mcaplog.timing import TimingReceiver
 from hil.mcaplog.writer import LogStats, RunLogWriter
+from hil.rt.stop import StopFlag
 
 __all__ = ["FrameLogger", "DEFAULT_MAX_BACKLOG", "PRIORITY_MESSAGES"]
 
@@ -154,7 +155,7 @@ class FrameLogger:
         except Exception as exc:  # the bus died (broker gone, interface down)
             put((segment, exc))
 
-    def run(self, stop_event: threading.Event | None = None, duration_s: float | None = None,
+    def run(self, stop_event: StopFlag | threading.Event | None = None, duration_s: float | None = None,
             on_ready: Callable[[], None] | None = None) -> LogStats:
         """Log until ``stop_event`` is set, ``duration_s`` passed, or every bus failed.
 
@@ -163,8 +164,9 @@ class FrameLogger:
 
         Parameters
         ----------
-        stop_event : threading.Event, optional
-            Ends the run when set (e.g. by a SIGTERM handler).
+        stop_event : StopFlag or threading.Event, optional
+            Ends the run when set; waited on between ticks. What a signal handler sets must be a
+            :class:`~hil.rt.stop.StopFlag` (an ``Event`` set in a handler can deadlock its ``wait``).
         duration_s : float, optional
             Ends the run after this long [s].
         on_ready : callable, optional

@@ -5,6 +5,7 @@
 - :mod:`hil.rt.stats` -- per-cycle timing rings and :class:`LoopStats`.
 - :mod:`hil.rt.setup` -- :func:`configure_realtime` (SCHED_FIFO, affinity, mlockall, GC).
 - :mod:`hil.rt.probe` -- host timing probe and a ``cyclictest`` wrapper.
+- :mod:`hil.rt.stop` -- :class:`StopFlag`, the lock-free stop flag signal handlers set.
 - :mod:`hil.rt.hostprobe` -- how a run records the probe (MCAP ``hil.host_probe``, ``summary.json``) and reads it back.
 
 See ``docs/realtime.md``.

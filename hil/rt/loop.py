@@ -55,7 +55,7 @@ ON_OVERRUN = ("catch_up", "skip")
 
 
 class StopEvent(Protocol):
-    """Anything with ``is_set()`` (e.g. :class:`threading.Event`)."""
+    """Anything with ``is_set()``: a :class:`hil.rt.stop.StopFlag` (what signal handlers set), a :class:`threading.Event`."""
 
     def is_set(self) -> bool: ...
 

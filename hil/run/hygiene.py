@@ -4,9 +4,10 @@ What every node process (``hil plant``, ``hil ecu``, ``hil gateway``) does
 around its loop, whatever the loop (:mod:`hil.run.process`,
 :mod:`hil.run.process_gateway`, :mod:`hil.run.process_lockstep`):
 
-:func:`install_stop_handlers` turns SIGINT, SIGTERM, SIGHUP and SIGQUIT into a
-stop event (the loop finishes its cycle, sends the rest of its timing, writes
-its statistics). :func:`die_with_parent` asks the kernel to send SIGTERM when
+:func:`~hil.rt.stop.install_stop_handlers` turns SIGINT, SIGTERM, SIGHUP and
+SIGQUIT into a lock-free stop flag (the loop finishes its cycle, sends the rest
+of its timing, writes its statistics; :mod:`hil.rt.stop` says why not a
+:class:`threading.Event`). :func:`die_with_parent` asks the kernel to send SIGTERM when
 the orchestrator dies (``PR_SET_PDEATHSIG``), so a killed ``hil run`` leaves
 no node behind. :func:`announce_ready` prints the one ``ready`` line an
 orchestrator waits for, :func:`announce_done` the ``done`` line after the
@@ -25,7 +26,6 @@ import logging
 import os
 import signal
 import sys
-import threading
 import time
 from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 from hil.errors import ConfigError
 from hil.rt.clock import RECOMMENDED_SPIN_S, seconds_to_ns
 from hil.rt.setup import configure_realtime
+from hil.rt.stop import STOP_SIGNALS, install_stop_handlers
 from hil.run.children import PARENT_PID_ENV
 
 if TYPE_CHECKING:  # python-can costs ~0.1-0.2 s to import; `hil --help` and `hil sim` reach this module
@@ -47,8 +48,6 @@ log = logging.getLogger("hil.rig")
 
 #: Phase of the ECU's loop behind the plant's, in periods (plant -> ECU -> plant within one period).
 ECU_PHASE = 0.5
-#: Signals that end a node process cleanly (statistics written).
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 
 _NS = 1_000_000_000
 _PR_SET_PDEATHSIG = 1
@@ -82,18 +81,6 @@ class RealtimeOptions:
     def __post_init__(self) -> None:
         if not 0.0 <= self.phase < 1.0:
             raise ConfigError(f"phase must be within [0, 1) periods, got {self.phase!r}")
-
-
-def install_stop_handlers() -> threading.Event:
-    """SIGINT, SIGTERM, SIGHUP and SIGQUIT set the returned event (the loop then ends after its cycle)."""
-    stop = threading.Event()
-
-    def handler(signum, frame) -> None:
-        stop.set()
-
-    for sig in STOP_SIGNALS:
-        signal.signal(sig, handler)
-    return stop
 
 
 def die_with_parent() -> None:

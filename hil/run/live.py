@@ -27,10 +27,10 @@ from __future__ import annotations
 import ipaddress
 import logging
 import queue
-import threading
 from collections.abc import Callable
 
 from hil.errors import ConfigError
+from hil.rt.loop import StopEvent
 from hil.mcaplog.live import FeedChannel, FeedMessage, FeedReceiver, FeedSchema
 
 __all__ = ["DEFAULT_LISTEN", "parse_listen", "LiveServer"]
@@ -180,7 +180,7 @@ class LiveServer:
             else:
                 self.ended = True
 
-    def serve(self, stop: threading.Event, on_ready: Callable[[], None] | None = None) -> None:
+    def serve(self, stop: StopEvent, on_ready: Callable[[], None] | None = None) -> None:
         """Serve until ``stop`` is set."""
         if on_ready is not None:
             on_ready()

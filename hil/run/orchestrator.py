@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hil.errors import BusError, ConfigError
-from hil.run.hygiene import STOP_SIGNALS
+from hil.rt.stop import STOP_SIGNALS, StopFlag
 from hil.run.launch import BROKER, LIVE, NODES, PRIORITIES, STOP_ORDER, Rig
 from hil.run.options import RunOptions, check_run_name, prepare_run_dir
 from hil.run.outcome import ProcessRecord, RunOutcome, RunStatus
@@ -68,19 +68,28 @@ class _Verdict:
 
 
 class _StopSignals:
-    """SIGINT, SIGTERM, SIGHUP and SIGQUIT set a flag (the rig is then stopped in order) for the ``with`` block."""
+    """SIGINT, SIGTERM, SIGHUP and SIGQUIT set a flag (the rig is then stopped in order) for the ``with`` block.
+
+    The handlers only set a :class:`~hil.rt.stop.StopFlag` (nothing that takes a lock or writes a stream,
+    which a second signal inside the first handler could deadlock or break); the warning is logged by the
+    first look at :attr:`flag` after the signal.
+    """
 
     def __init__(self) -> None:
-        self.flag = False
+        self._stop = StopFlag()
+        self._said = False
         self._old: dict = {}
 
-    def _on_signal(self, signum, frame) -> None:
-        if not self.flag:
-            log.warning("hil run: %s; stopping the rig", signal.Signals(signum).name)
-        self.flag = True
+    @property
+    def flag(self) -> bool:
+        """Whether a stop signal arrived (says which, once)."""
+        if self._stop.is_set() and not self._said:
+            self._said = True
+            log.warning("hil run: %s; stopping the rig", signal.Signals(self._stop.signum).name)
+        return self._stop.is_set()
 
     def __enter__(self) -> "_StopSignals":
-        self._old = {s: signal.signal(s, self._on_signal) for s in STOP_SIGNALS}
+        self._old = {s: signal.signal(s, self._stop.on_signal) for s in STOP_SIGNALS}
         return self
 
     def __exit__(self, *exc) -> None:

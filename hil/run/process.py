@@ -37,13 +37,12 @@ loop (stop signals, dying with the orchestrator, ready lines, statistics) is
 
 from __future__ import annotations
 
-import threading
 
 import can
 
 from hil.can.enums import NodeState
 from hil.rt.clock import MonotonicClock
-from hil.rt.loop import PeriodicLoop
+from hil.rt.loop import PeriodicLoop, StopEvent
 from hil.run.bus_io import batch_sender, receiver
 from hil.run.hygiene import RealtimeOptions, aligned_start_s, setup_realtime
 
@@ -63,7 +62,7 @@ def run_node_realtime(
     *,
     name: str,
     options: RealtimeOptions,
-    stop: threading.Event,
+    stop: StopEvent,
     n_steps: int | None = None,
     timing_to: str | None = None,
     on_ready=None,
@@ -81,7 +80,7 @@ def run_node_realtime(
     options
         Real-time setup, spin and phase.
     stop
-        Set by SIGINT/SIGTERM.
+        Set by the stop signals (:func:`hil.rt.stop.install_stop_handlers`).
     n_steps
         Run steps after which the node stops by itself (the next slot sends its STOPPED
         heartbeat); ``None``: until ``RIG_CONTROL`` STOP.

@@ -15,14 +15,13 @@ any other node.
 from __future__ import annotations
 
 import select
-import threading
 import time
 
 import can
 
 from hil.can.enums import RigCommand
 from hil.rt.clock import seconds_to_ns
-from hil.rt.loop import PeriodicLoop
+from hil.rt.loop import PeriodicLoop, StopEvent
 from hil.run.bus_io import batch_sender, receiver
 from hil.run.hygiene import RealtimeOptions, aligned_start_s, setup_realtime, wait_fd
 from hil.run.process import MAX_DRAIN, TIMING_EVERY
@@ -146,7 +145,7 @@ def run_gateway_realtime(
     plant_bus: can.BusABC,
     *,
     options: RealtimeOptions,
-    stop: threading.Event,
+    stop: StopEvent,
     tick_s: float = GATEWAY_TICK_S,
     timing_to: str | None = None,
     on_ready=None,
@@ -162,7 +161,7 @@ def run_gateway_realtime(
     options
         Real-time setup; ``spin_s`` is the busy-wait before a release.
     stop
-        Set by SIGINT/SIGTERM.
+        Set by the stop signals (:func:`hil.rt.stop.install_stop_handlers`).
     tick_s
         Housekeeping tick [s]: heartbeat every 100 ms worth of ticks, timing datagrams.
     timing_to, on_ready

@@ -6,12 +6,12 @@ The real-time loops are :mod:`hil.run.process` (plant, ECU) and
 
 from __future__ import annotations
 
-import threading
 import time
 
 import can
 
 from hil.errors import SimulationError
+from hil.rt.loop import StopEvent
 from hil.run.bus_io import batch_sender as _batch_sender, receiver as _receiver
 from hil.run.process_gateway import held_at_exit
 
@@ -21,7 +21,7 @@ class Stopped(Exception):
     """The stop event was set while waiting for a peer (SIGINT/SIGTERM: not an error)."""
 
 
-def _recv_until(recv, accept, *, stop: threading.Event, timeout_s: float | None, what: str) -> None:
+def _recv_until(recv, accept, *, stop: StopEvent, timeout_s: float | None, what: str) -> None:
     """Receive frames, handing each to ``accept``, until it returns True.
 
     Raises
@@ -52,7 +52,7 @@ def run_node_lockstep(
     name: str,
     n_steps: int,
     stall_timeout_s: float,
-    stop: threading.Event,
+    stop: StopEvent,
     on_ready=None,
 ) -> dict:
     """Drive the plant or the ECU through the lockstep protocol for ``n_steps`` steps.
@@ -117,7 +117,7 @@ def run_gateway_lockstep(
     *,
     n_steps: int,
     stall_timeout_s: float,
-    stop: threading.Event,
+    stop: StopEvent,
     on_ready=None,
 ) -> dict:
     """The gateway's half of the lockstep protocol (:class:`~hil.rig.lockstep.LockstepGateway`) over two buses.
