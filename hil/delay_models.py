@@ -62,7 +62,6 @@ from abc import ABC, abstractmethod
 from pathlib import Path as FsPath
 
 import numpy as np
-from scipy.special import ndtr, ndtri
 
 from hil.errors import ConfigError
 
@@ -188,6 +187,8 @@ class NormalFrameDelay(FrameDelayModel):
         self.min_s, self.max_s = float(min_s), float(max_s)
         self.a = (self.min_s - self.mean_s) / self.std_s
         self.b = (self.max_s - self.mean_s) / self.std_s
+        from scipy.special import ndtr, ndtri  # ~0.15-0.2 s to import: only the runs that draw normal jitter
+
         lo, hi = float(ndtr(self.a)), float(ndtr(self.b))
 
         def fill(n: int) -> np.ndarray:

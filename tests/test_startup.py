@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -45,3 +46,12 @@ def test_hil_sim_paper_without_figures_does_not_import_matplotlib_or_scipy_optim
     assert "hil.sim.kernel" in names
     bad = {n for n in names if n.split(".")[0] == "matplotlib" or n.startswith(("scipy.optimize", "scipy.signal"))}
     assert not bad, sorted(bad)[:5]
+
+
+def test_planning_a_run_without_normal_jitter_does_not_import_scipy_special():
+    # every node process plans its run at start; scipy.special (~0.15-0.2 s) is only for truncated-normal jitter
+    smoke = Path(__file__).resolve().parents[1] / "rig" / "scenarios" / "smoke.toml"
+    code = ("from hil.scenario import load_scenario; from hil.scenario.plan import plan_run; "
+            f"plan_run(load_scenario({str(smoke)!r}), clock='realtime')")
+    names = imported(code, module=False)
+    assert "hil.delay_models" in names and "scipy.special" not in names
