@@ -173,3 +173,22 @@ def test_a_second_sender_of_a_nodes_own_ids_latches_foreign_sender(path):
     assert ecu.state == NodeState.FAILSAFE and ecu.failsafe_reason == FailsafeReason.FOREIGN_SENDER
     assert ecu.stats.foreign_sender_frames == {"STEERING_CMD": 1}
 
+
+
+def test_a_forged_steering_command_on_the_plant_segment_latches_the_gateway_and_reaches_the_ecu_as_its_own():
+    # On SocketCAN anyone on the plant segment can send STEERING_CMD, which there only the gateway sends.
+    from hil.rig.gateway import Gateway
+    from hil.scenario import GatewayConfig
+
+    plan = plan_run(parse_scenario({"name": "t", "path": {"maneuver": "single_lane_change"}}))
+    gw = Gateway(GatewayConfig.constant(fwd_s=0.0, back_s=0.05), db=DB)
+    ecu = EcuNode.from_plan(plan, db=DB)
+    ecu.start()
+    ecu.step(0, 0.0)
+    fake = E2EEncoder(DB).encode("STEERING_CMD", {"MODE": 1, "DELTA_F": 0.3, "DELTA_F_RATE": 0.0, "STEP": 0})
+    assert gw.on_frame(fake, "back", 0.001)
+    assert gw.foreign_sender_s == 0.001 and gw.stats.back.foreign_sender_frames == {"STEERING_CMD": 1}
+    assert ecu.state == NodeState.RUNNING
+    for _, msg in gw.due(gw.next_release_s()):  # one back delay later, on the ECU segment
+        ecu.on_frame(msg, 0.051)
+    assert ecu.state == NodeState.FAILSAFE and ecu.failsafe_reason == FailsafeReason.FOREIGN_SENDER

@@ -251,6 +251,29 @@ def test_rig_control_and_sync_are_not_forwarded_but_heartbeats_are():
     assert gw.stats.back.not_forwarded == 2
 
 
+def test_a_second_sender_of_forwarded_ids_is_counted_latched_in_the_heartbeat_and_still_forwarded():
+    from hil.can.codec import decode_payload
+    from hil.can.enums import FailsafeReason, NodeState
+
+    enc = E2EEncoder()
+    gw = Gateway(GatewayConfig(), step_s=DT)
+    cmd = enc.encode("STEERING_CMD", {"MODE": 1, "DELTA_F": 0.01, "DELTA_F_RATE": 0.0, "STEP": 0})
+    state = enc.encode("TRACKING_STATE", {"E_Y": 0.0, "DPSI_P": 0.0, "STEP": 0})
+    assert gw.on_frame(cmd, "fwd", 0.0) and gw.on_frame(state, "back", 0.0)  # each from its own segment
+    status = gw.status_frames()["ecu"]
+    v = decode_payload(gw.db.get_message_by_name("GATEWAY_STATUS"), bytes(status.data))
+    assert gw.foreign_sender_s is None and v["NODE_STATE"] == NodeState.RUNNING
+    # the ECU's command arriving from the plant segment, the plant's state from the ECU segment: not the gateway's
+    assert gw.on_frame(cmd, "back", 2 * DT) and gw.on_frame(state, "fwd", 3 * DT)
+    assert gw.stats.back.foreign_sender_frames == {"STEERING_CMD": 1}
+    assert gw.stats.fwd.foreign_sender_frames == {"TRACKING_STATE": 1}
+    assert gw.foreign_sender_s == 2 * DT and gw.stats.back.summary()["foreign_sender_frames"] == {"STEERING_CMD": 1}
+    assert [m for d, m in gw.due(3 * DT) if d == "back"] == [state, cmd]  # forwarded, so its owner sees it too
+    for seg, msg in gw.status_frames(state=NodeState.RUNNING).items():  # a latch: what the caller says is overridden
+        v = decode_payload(gw.db.get_message_by_name("GATEWAY_STATUS"), bytes(msg.data))
+        assert (v["NODE_STATE"], v["FAILSAFE_REASON"]) == (NodeState.FAILSAFE, FailsafeReason.FOREIGN_SENDER), seg
+
+
 def test_sync_frame_counts_what_was_released_on_its_segment():
     from hil.can.parser import CanParser
 

@@ -20,6 +20,17 @@ on the plant segment; the paper's input delay, Fig. 5a), ``"back"`` is plant
    earlier one of its ID (frames of different IDs may overtake each other).
    Equal release times leave in receive order.
 
+**Second sender** (cf. panda's relay-malfunction check). On each segment the
+gateway is the only sender of the other segment's node's IDs (on the plant
+segment, the ECU's ``STEERING_CMD`` and ``ECU_STATUS``; on the ECU segment,
+the plant's messages), and it never receives its own frames. A frame with
+one of those IDs arriving *from* that segment was sent by someone else (on
+SocketCAN, anyone on the interface). The gateway counts it
+(``foreign_sender_frames`` of the direction, by message), latches its
+``GATEWAY_STATUS`` to ``FAILSAFE`` / ``FOREIGN_SENDER`` (the orchestrator
+ends the run on it) and still forwards it, so the node whose ID it is sees a
+frame with its own ID and latches ``FOREIGN_SENDER`` too (:mod:`hil.rig.node`).
+
 :meth:`Gateway.due` returns the frames whose release time has come, in
 release order, and records for each the delay it *actually* applied:
 ``now - t`` with ``now`` the time passed to :meth:`due` (the shell passes the
@@ -56,6 +67,8 @@ __all__ = ["Gateway", "GatewayStats", "DirectionStats", "NOT_FORWARDED", "SEGMEN
 NOT_FORWARDED = ("RIG_CONTROL", "RIG_SYNC", "GATEWAY_STATUS", "LOGGER_STATUS")
 #: The segment each direction delivers to.
 SEGMENT_OF = {"fwd": "plant", "back": "ecu"}
+#: The DBC node whose frames each direction carries.
+SOURCE_NODE = {"fwd": "ECU", "back": "PLANT"}
 _U16 = 0xFFFF
 
 
@@ -84,6 +97,9 @@ class DirectionStats:
         Frames released by :meth:`Gateway.due`.
     held_by_order
         Frames whose release was pushed back to keep per-ID order.
+    foreign_sender_frames
+        Frames received with an ID only the gateway sends on that segment (a second sender), by
+        message name; forwarded all the same.
     max_queue
         Largest number of frames waiting at once.
     sampled_s, scheduled_s, applied_s
@@ -97,6 +113,7 @@ class DirectionStats:
     lost: int = 0
     forwarded: int = 0
     held_by_order: int = 0
+    foreign_sender_frames: dict = field(default_factory=dict)
     max_queue: int = 0
     sampled_s: array = field(default_factory=lambda: array("d"))
     scheduled_s: array = field(default_factory=lambda: array("d"))
@@ -111,6 +128,7 @@ class DirectionStats:
             "lost": self.lost,
             "not_forwarded": self.not_forwarded,
             "held_by_order": self.held_by_order,
+            "foreign_sender_frames": dict(self.foreign_sender_frames),
             "max_queue": self.max_queue,
             "applied_s": delay_summary(self.applied_s),
             "late_s": delay_summary(late),
@@ -201,6 +219,12 @@ class Gateway:
         self.db = load_dbc() if db is None else db
         self._dirs = {d: _Direction(d, config.delay(d), config.loss(d), config.seed) for d in DIRECTIONS}
         self._not_forwarded = {self.db.get_message_by_name(n).frame_id for n in NOT_FORWARDED}
+        # per direction: the IDs the gateway alone sends onto the segment that direction comes from
+        self._foreign = {d: {m.frame_id: m.name for m in self.db.messages
+                             if SOURCE_NODE[o] in m.senders and not m.is_extended_frame}
+                         for d, o in (("fwd", "back"), ("back", "fwd"))}
+        #: When the gateway first saw a second sender (its time base), or None.
+        self.foreign_sender_s: float | None = None
         self._seq = itertools.count()
         # One encoder per segment: each segment carries its own alive-counter sequence.
         self._encoders = {seg: E2EEncoder(self.db, clip=True) for seg in SEGMENT_OF.values()}
@@ -247,6 +271,11 @@ class Gateway:
         if fid in self._not_forwarded and not key_id[1]:
             st.not_forwarded += 1
             return False
+        foreign = None if key_id[1] else self._foreign[d.name].get(fid)
+        if foreign is not None:
+            st.foreign_sender_frames[foreign] = st.foreign_sender_frames.get(foreign, 0) + 1
+            if self.foreign_sender_s is None:
+                self.foreign_sender_s = float(now_s)
         delay, loss = d.stream(key_id)
         if loss.lost():
             st.lost += 1
@@ -328,7 +357,13 @@ class Gateway:
         deadline_misses: int = 0,
         wake_latency_max_s: float = 0.0,
     ) -> dict[str, can.Message]:
-        """The ``GATEWAY_STATUS`` heartbeat for each segment (``{"ecu": msg, "plant": msg}``)."""
+        """The ``GATEWAY_STATUS`` heartbeat for each segment (``{"ecu": msg, "plant": msg}``).
+
+        Once a second sender was seen (:attr:`foreign_sender_s`) the state is ``FAILSAFE`` with
+        reason ``FOREIGN_SENDER``, whatever ``state`` and ``reason`` say (a latch, as in the nodes).
+        """
+        if self.foreign_sender_s is not None:
+            state, reason = NodeState.FAILSAFE, FailsafeReason.FOREIGN_SENDER
         values = {
             "NODE_STATE": int(state),
             "FAILSAFE_REASON": int(reason),
