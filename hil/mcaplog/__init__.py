@@ -23,10 +23,14 @@ __all__ = ["RunLogWriter", "FrameLogger", "LogStats", "TimingBatch", "TimingSink
 
 def __getattr__(name: str):
     # Lazy: a node importing TimingSink should not pay for cantools/mcap.
-    if name in ("RunLogWriter", "LogStats"):
-        from hil.mcaplog import writer
+    if name == "RunLogWriter":
+        from hil.mcaplog.writer import RunLogWriter
 
-        return getattr(writer, name)
+        return RunLogWriter
+    if name == "LogStats":
+        from hil.mcaplog.log_stats import LogStats
+
+        return LogStats
     if name == "FrameLogger":
         from hil.mcaplog.recorder import FrameLogger
 

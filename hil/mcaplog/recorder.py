@@ -7,7 +7,7 @@ socket and lets the writer flush on time.
 
 Overload is never silent. When ``max_backlog`` frames wait, a receive thread
 drops the frame it just received and counts it per segment
-(:attr:`LogStats.dropped <hil.mcaplog.writer.LogStats>`), except the rig's
+(:attr:`LogStats.dropped <hil.mcaplog.log_stats.LogStats>`), except the rig's
 control and heartbeat frames (``RIG_CONTROL``, ``RIG_SYNC``, ``*_STATUS``: a
 few per second, what a reader needs to tell what happened), which have
 ``PRIORITY_HEADROOM`` more places. The counts reach every ``/hil/logger``

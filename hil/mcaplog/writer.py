@@ -35,7 +35,6 @@ import os
 import socket
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -48,6 +47,7 @@ from hil.can import e2e
 from hil.can.codec import default_dbc_path, e2e_layout, load_dbc
 from hil.errors import ConfigError, LogError
 from hil.mcaplog import layout as L
+from hil.mcaplog.log_stats import LogStats
 from hil.mcaplog.mcapfile import McapWriter, open_unbuffered
 from hil.mcaplog.timing import TimingBatch
 
@@ -57,114 +57,6 @@ logger = logging.getLogger(__name__)
 
 #: Chunk compressions :class:`RunLogWriter` accepts.
 COMPRESSIONS = ("zstd", "lz4", "none")
-
-
-@dataclass
-class LogStats:
-    """What a log holds, per segment (also written as the ``hil.summary`` metadata).
-
-    Attributes
-    ----------
-    frames, unknown_id, undecodable, not_data : dict of str to int
-        Per segment: frames logged raw, frames whose ID is not in the DBC,
-        frames with a DBC ID that cantools could not decode (e.g. wrong
-        DLC), remote/error frames (raw only).
-    timing_batches : int
-        Timing batches written.
-    timing_lost, timing_malformed : int
-        Timing datagrams missing from their senders' sequence / not valid.
-    bus_errors : dict of str to str
-        Segments whose bus failed, with the error.
-    bytes : int
-        File size [bytes] (after :meth:`RunLogWriter.finish`; before, the bytes flushed).
-    duration_s : float
-        Wall time from opening the file to finishing it [s].
-    flushes : int
-        Chunks closed by the time-based flush or by the size limit's flushes.
-    max_backlog : int
-        Largest number of received frames waiting to be written.
-    dropped : dict of str to int
-        Per segment: frames received but not logged because the backlog was
-        full (the logger could not keep up); never silent: counted here, in
-        every ``/hil/logger`` status message, the ``hil.summary`` metadata,
-        ``hil log``'s last line and exit status.
-    backlog : int
-        Frames waiting to be written at the last status.
-    stop_reason : str
-        Why the logger stopped (``signal``, ``duration``, ``buses closed``, ...).
-    """
-
-    frames: dict[str, int] = field(default_factory=dict)
-    unknown_id: dict[str, int] = field(default_factory=dict)
-    undecodable: dict[str, int] = field(default_factory=dict)
-    not_data: dict[str, int] = field(default_factory=dict)
-    timing_batches: int = 0
-    timing_lost: int = 0
-    timing_malformed: int = 0
-    bus_errors: dict[str, str] = field(default_factory=dict)
-    bytes: int = 0
-    duration_s: float = 0.0
-    flushes: int = 0
-    max_backlog: int = 0
-    dropped: dict[str, int] = field(default_factory=dict)
-    backlog: int = 0
-    stop_reason: str = ""
-
-    @property
-    def frames_total(self) -> int:
-        """Frames logged on all segments."""
-        return sum(self.frames.values())
-
-    @property
-    def dropped_total(self) -> int:
-        """Frames dropped on all segments."""
-        return sum(self.dropped.values())
-
-    @property
-    def status(self) -> str:
-        """``"ok"`` (everything received is logged), ``"dropped"`` (frames dropped, counted) or ``"bus_error"``."""
-        if self.bus_errors:
-            return "bus_error"
-        return "dropped" if self.dropped_total else "ok"
-
-    def to_dict(self) -> dict:
-        """JSON-ready counters (the ``/hil/logger`` status message and ``hil log --stats-out``)."""
-        return {"status": self.status, "frames": dict(self.frames), "frames_total": self.frames_total,
-                "dropped": dict(self.dropped), "dropped_total": self.dropped_total, "backlog": self.backlog,
-                "max_backlog": self.max_backlog, "unknown_id": dict(self.unknown_id),
-                "undecodable": dict(self.undecodable), "not_data": dict(self.not_data),
-                "timing_batches": self.timing_batches, "timing_lost": self.timing_lost,
-                "timing_malformed": self.timing_malformed, "bus_errors": dict(self.bus_errors),
-                "flushes": self.flushes, "bytes": self.bytes, "duration_s": self.duration_s,
-                "stop_reason": self.stop_reason}
-
-    def to_metadata(self) -> dict[str, str]:
-        """Flat string map for the MCAP ``hil.summary`` metadata record."""
-        out = {"frames_total": str(self.frames_total), "dropped_total": str(self.dropped_total),
-               "status": self.status}
-        for name in ("frames", "unknown_id", "undecodable", "not_data", "dropped"):
-            for seg, n in getattr(self, name).items():
-                out[f"{name}.{seg}"] = str(n)
-        for seg, err in self.bus_errors.items():
-            out[f"bus_error.{seg}"] = err
-        for name in ("timing_batches", "timing_lost", "timing_malformed", "flushes", "max_backlog"):
-            out[name] = str(getattr(self, name))
-        out["duration_s"] = repr(self.duration_s)
-        out["stop_reason"] = self.stop_reason
-        return out
-
-    def summary_line(self, path: str | os.PathLike = "") -> str:
-        """One line for humans, e.g. ``run.mcap: ecu 1000 frames, plant 1000 frames; ...``."""
-        segs = ", ".join(f"{s} {n} frames" for s, n in self.frames.items()) or "no segments"
-        unknown, bad = sum(self.unknown_id.values()), sum(self.undecodable.values())
-        where = f"{os.fspath(path)}: " if path else ""
-        drops = ", ".join(f"{s} {n}" for s, n in self.dropped.items() if n)
-        text = (f"{where}{segs}; dropped {self.dropped_total}{f' ({drops})' if drops else ''}; "
-                f"unknown id {unknown}, undecodable {bad}; {self.timing_batches} timing batches; "
-                f"{self.bytes} bytes in {self.duration_s:.1f} s; status {self.status}")
-        if self.bus_errors:
-            text += "; bus errors: " + ", ".join(f"{s}: {e}" for s, e in self.bus_errors.items())
-        return text
 
 
 class _Decoded:
@@ -254,31 +146,10 @@ class RunLogWriter:
                  scenario: str | os.PathLike | None = None, run_info: Mapping[str, str] | None = None,
                  fsync: bool = False, clock: Callable[[], float] = time.monotonic, scene: bool = True,
                  live=None) -> None:
-        if compression not in COMPRESSIONS:
-            raise ConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
-        if not (isinstance(chunk_size, int) and chunk_size >= 1):
-            raise ConfigError(f"chunk_size must be an integer >= 1 byte, got {chunk_size!r}")
-        if not (isinstance(flush_interval_s, (int, float)) and 0 < flush_interval_s < float("inf")):
-            raise ConfigError(f"flush_interval_s must be a finite number > 0, got {flush_interval_s!r}")
-        specs = dict(segments) if isinstance(segments, Mapping) else {s: None for s in segments}
-        if not specs:
-            raise ConfigError("a run log needs at least one segment")
-        for seg in specs:
-            L.check_name(seg, "segment")
-        if isinstance(dbc, Database):
-            self.db, dbc_name, dbc_bytes = dbc, "hil.dbc", dbc.as_dbc_string().encode()
-        else:
-            dbc_path = default_dbc_path() if dbc is None else Path(dbc)
-            self.db = load_dbc(dbc_path)
-            dbc_name, dbc_bytes = dbc_path.name, dbc_path.read_bytes()
-        scen_bytes, scen_name = None, ""
-        if scenario is not None:
-            scen_path = Path(scenario)
-            try:
-                scen_bytes = scen_path.read_bytes()
-            except OSError as exc:
-                raise ConfigError(f"cannot read scenario {scen_path}: {exc}") from exc
-            scen_name = _scenario_name(scen_bytes, scen_path.stem)
+        specs = _checked_segments(segments, compression=compression, chunk_size=chunk_size,
+                                  flush_interval_s=flush_interval_s)
+        self.db, dbc_name, dbc_bytes = _dbc_source(dbc)
+        scen_bytes, scen_name = _scenario_source(scenario)
         encoders = {m.name: L.DecodedEncoder(m) for m in self.db.messages}  # may raise: before the file exists
         layouts = {m.name: e2e_layout(m) for m in self.db.messages}
         self.path = Path(path)
@@ -295,48 +166,17 @@ class RunLogWriter:
         self._live = live
         self._add = self._mcap.add_message  # every message goes through this (and to the live feed, if any)
         start_ns = time.time_ns()
-        info = {
-            "layout_version": str(L.LAYOUT_VERSION),
-            "hil_version": hil.__version__,
-            "host": socket.gethostname(),
-            "pid": str(os.getpid()),
-            "start_time_ns": str(start_ns),
-            "start_time": datetime.fromtimestamp(start_ns / 1e9, timezone.utc).isoformat(timespec="microseconds"),
-            "segments": ",".join(specs),
-            "dbc": dbc_name,
-            "scenario": scen_name,
-            "scenario_file": Path(scenario).name if scenario is not None else "",
-            "compression": compression,
-            "chunk_size": str(chunk_size),
-            "flush_interval_s": repr(self.flush_interval_s),
-        }
-        for seg, spec in specs.items():
-            info[f"bus.{seg}"] = spec or ""
-        info.update({str(k): str(v) for k, v in (run_info or {}).items()})
-        self.run_info = info
+        info = self.run_info = _run_metadata(
+            start_ns, specs, dbc_name=dbc_name, scenario_name=scen_name,
+            scenario_file=Path(scenario).name if scenario is not None else "", compression=compression,
+            chunk_size=chunk_size, flush_interval_s=self.flush_interval_s, extra=run_info)
         # Metadata and attachments go first, outside any chunk, so that a
         # file cut short by a crash still has them.
         self._mcap.add_metadata(L.RUN_METADATA, info)
         self._mcap.add_attachment(start_ns, start_ns, dbc_name, L.DBC_MEDIA_TYPE, dbc_bytes)
         if scen_bytes is not None:
             self._mcap.add_attachment(start_ns, start_ns, Path(scenario).name, L.SCENARIO_MEDIA_TYPE, scen_bytes)
-        frame_schema = self._mcap.register_schema(L.FRAME_SCHEMA_NAME, L.SCHEMA_ENCODING,
-                                                  L.schema_bytes(L.frame_schema()))
-        dec_schemas = {m.name: self._mcap.register_schema(L.decoded_schema_name(m.name), L.SCHEMA_ENCODING,
-                                                          L.schema_bytes(L.decoded_schema(m)))
-                       for m in self.db.messages}
-        self._segments: dict[str, _Segment] = {}
-        for seg, spec in specs.items():
-            channel = _bus_channel(spec, seg)
-            meta = {"segment": seg, "bus": spec or "", "channel": channel}
-            raw_id = self._mcap.register_channel(L.raw_topic(seg), L.MESSAGE_ENCODING, frame_schema, meta)
-            s = self._segments[seg] = _Segment(seg, spec or "", channel, raw_id)
-            for m in self.db.messages:
-                cid = self._mcap.register_channel(
-                    L.decoded_topic(seg, m.name), L.MESSAGE_ENCODING, dec_schemas[m.name],
-                    dict(meta, message=m.name, frame_id=str(m.frame_id),
-                         is_extended_id="true" if m.is_extended_frame else "false"))
-                s.decoded[(m.frame_id, bool(m.is_extended_frame))] = _Decoded(m, layouts[m.name], encoders[m.name], cid)
+        self._segments = self._register_segments(specs, layouts, encoders)
         status_schema = self._mcap.register_schema(L.STATUS_SCHEMA_NAME, L.SCHEMA_ENCODING,
                                                    L.schema_bytes(L.status_schema()))
         self._status_id = self._mcap.register_channel(L.STATUS_TOPIC, L.MESSAGE_ENCODING, status_schema, {})
@@ -359,6 +199,27 @@ class RunLogWriter:
         self._frames_pending = 0
         self._last_flush = clock()
         self._finished = False
+
+    def _register_segments(self, specs: Mapping[str, str | None], layouts: dict, encoders: dict) -> dict:
+        """One raw channel per segment and one decoded channel per segment and DBC message."""
+        frame_schema = self._mcap.register_schema(L.FRAME_SCHEMA_NAME, L.SCHEMA_ENCODING,
+                                                  L.schema_bytes(L.frame_schema()))
+        dec_schemas = {m.name: self._mcap.register_schema(L.decoded_schema_name(m.name), L.SCHEMA_ENCODING,
+                                                          L.schema_bytes(L.decoded_schema(m)))
+                       for m in self.db.messages}
+        segments: dict[str, _Segment] = {}
+        for seg, spec in specs.items():
+            channel = _bus_channel(spec, seg)
+            meta = {"segment": seg, "bus": spec or "", "channel": channel}
+            raw_id = self._mcap.register_channel(L.raw_topic(seg), L.MESSAGE_ENCODING, frame_schema, meta)
+            s = segments[seg] = _Segment(seg, spec or "", channel, raw_id)
+            for m in self.db.messages:
+                cid = self._mcap.register_channel(
+                    L.decoded_topic(seg, m.name), L.MESSAGE_ENCODING, dec_schemas[m.name],
+                    dict(meta, message=m.name, frame_id=str(m.frame_id),
+                         is_extended_id="true" if m.is_extended_frame else "false"))
+                s.decoded[(m.frame_id, bool(m.is_extended_frame))] = _Decoded(m, layouts[m.name], encoders[m.name], cid)
+        return segments
 
     # ------------------------------------------------------------------ writing
     @property
@@ -605,6 +466,67 @@ class RunLogWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.finish("exception" if exc_type is not None else "finished")
+
+
+def _checked_segments(segments, *, compression: str, chunk_size: int, flush_interval_s: float) -> dict:
+    """The writer's options checked (one ConfigError each); ``{segment: bus spec or None}``."""
+    if compression not in COMPRESSIONS:
+        raise ConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
+    if not (isinstance(chunk_size, int) and chunk_size >= 1):
+        raise ConfigError(f"chunk_size must be an integer >= 1 byte, got {chunk_size!r}")
+    if not (isinstance(flush_interval_s, (int, float)) and 0 < flush_interval_s < float("inf")):
+        raise ConfigError(f"flush_interval_s must be a finite number > 0, got {flush_interval_s!r}")
+    specs = dict(segments) if isinstance(segments, Mapping) else {s: None for s in segments}
+    if not specs:
+        raise ConfigError("a run log needs at least one segment")
+    for seg in specs:
+        L.check_name(seg, "segment")
+    return specs
+
+
+def _dbc_source(dbc) -> tuple[Database, str, bytes]:
+    """``(database, attachment name, attachment bytes)`` of a DBC given as a Database, a path or None."""
+    if isinstance(dbc, Database):
+        return dbc, "hil.dbc", dbc.as_dbc_string().encode()
+    dbc_path = default_dbc_path() if dbc is None else Path(dbc)
+    return load_dbc(dbc_path), dbc_path.name, dbc_path.read_bytes()
+
+
+def _scenario_source(scenario) -> tuple[bytes | None, str]:
+    """``(file bytes, scenario name)`` of the scenario file to attach (``(None, "")`` without one)."""
+    if scenario is None:
+        return None, ""
+    scen_path = Path(scenario)
+    try:
+        data = scen_path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"cannot read scenario {scen_path}: {exc}") from exc
+    return data, _scenario_name(data, scen_path.stem)
+
+
+def _run_metadata(start_ns: int, specs: Mapping[str, str | None], *, dbc_name: str, scenario_name: str,
+                  scenario_file: str, compression: str, chunk_size: int, flush_interval_s: float,
+                  extra: Mapping[str, str] | None) -> dict[str, str]:
+    """The ``hil.run`` metadata record (docs/mcap.md); ``extra`` (``run_info``) last, as given."""
+    info = {
+        "layout_version": str(L.LAYOUT_VERSION),
+        "hil_version": hil.__version__,
+        "host": socket.gethostname(),
+        "pid": str(os.getpid()),
+        "start_time_ns": str(start_ns),
+        "start_time": datetime.fromtimestamp(start_ns / 1e9, timezone.utc).isoformat(timespec="microseconds"),
+        "segments": ",".join(specs),
+        "dbc": dbc_name,
+        "scenario": scenario_name,
+        "scenario_file": scenario_file,
+        "compression": compression,
+        "chunk_size": str(chunk_size),
+        "flush_interval_s": repr(flush_interval_s),
+    }
+    for seg, spec in specs.items():
+        info[f"bus.{seg}"] = spec or ""
+    info.update({str(k): str(v) for k, v in (extra or {}).items()})
+    return info
 
 
 def _dbc_key(db: Database, name: str) -> tuple[int, bool] | None:
