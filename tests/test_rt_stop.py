@@ -4,8 +4,9 @@ A handler that calls ``threading.Event.set()`` deadlocks when a second stop
 signal arrives inside the first handler (or inside the loop's
 ``Event.wait()``): the nested ``set()`` waits for the event's lock, which its
 own thread holds. A killed multithreaded orchestrator sends its children one
-PDEATHSIG per exiting thread, so CI saw a gateway hang so after ``kill -9``
-of ``hil run``; under a burst of signals the old handler hung 2 runs in 3.
+PDEATHSIG per exiting thread: that is how CI saw a gateway hang after
+``kill -9`` of ``hil run``. With the old handler the burst test below hung in
+5 runs of 5.
 """
 
 from __future__ import annotations
