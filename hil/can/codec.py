@@ -46,6 +46,7 @@ __all__ = [
     "load_dbc",
     "e2e_layout",
     "cycle_time_s",
+    "transmit_ids",
     "quantization_step",
     "encode_payload",
     "decode_payload",
@@ -189,6 +190,16 @@ def cycle_time_s(message: Message) -> float | None:
     if not message.cycle_time:
         return None
     return message.cycle_time / 1000.0
+
+
+def transmit_ids(db: Database, node: str) -> dict[int, str]:
+    """``{frame ID: message name}`` of the standard-ID messages the DBC says ``node`` sends.
+
+    What a rig node alone puts on its segment (and the gateway alone forwards onto the other):
+    a frame with one of these IDs from anyone else is a second sender (:mod:`hil.rig.node`,
+    :mod:`hil.rig.gateway`).
+    """
+    return {m.frame_id: m.name for m in db.messages if node in (m.senders or ()) and not m.is_extended_frame}
 
 
 def quantization_step(message: Message, signal_name: str) -> float:

@@ -55,7 +55,7 @@ import can
 import numpy as np
 from cantools.database.can import Database
 
-from hil.can.codec import E2EEncoder, load_dbc
+from hil.can.codec import E2EEncoder, load_dbc, transmit_ids
 from hil.can.enums import FailsafeReason, NodeState
 from hil.errors import ConfigError
 from hil.delay_models import stream_generators
@@ -220,9 +220,7 @@ class Gateway:
         self._dirs = {d: _Direction(d, config.delay(d), config.loss(d), config.seed) for d in DIRECTIONS}
         self._not_forwarded = {self.db.get_message_by_name(n).frame_id for n in NOT_FORWARDED}
         # per direction: the IDs the gateway alone sends onto the segment that direction comes from
-        self._foreign = {d: {m.frame_id: m.name for m in self.db.messages
-                             if SOURCE_NODE[o] in m.senders and not m.is_extended_frame}
-                         for d, o in (("fwd", "back"), ("back", "fwd"))}
+        self._foreign = {d: transmit_ids(self.db, SOURCE_NODE[o]) for d, o in (("fwd", "back"), ("back", "fwd"))}
         #: When the gateway first saw a second sender (its time base), or None.
         self.foreign_sender_s: float | None = None
         self._seq = itertools.count()

@@ -54,7 +54,7 @@ from collections import Counter
 import can
 from cantools.database.can import Database
 
-from hil.can.codec import E2EEncoder, cycle_time_s, load_dbc
+from hil.can.codec import E2EEncoder, cycle_time_s, load_dbc, transmit_ids
 from hil.can.enums import FailsafeReason, NodeState, RigCommand
 from hil.can.parser import CanParser
 from hil.can.secoc import SecOCVerifier
@@ -142,8 +142,7 @@ class RigNode:
         self._id_control = self.db.get_message_by_name("RIG_CONTROL").frame_id
         self._id_sync = self.db.get_message_by_name("RIG_SYNC").frame_id
         self._not_counted = {self.db.get_message_by_name(n).frame_id for n in INFRASTRUCTURE_MESSAGES}
-        self._own = {m.frame_id: m.name for m in self.db.messages
-                     if self.NODE in m.senders and not m.is_extended_frame}
+        self._own = transmit_ids(self.db, self.NODE)
         self._foreign_sender: Counter = Counter()
         self._foreign_pending_s: float | None = None
         self._resets_refused = 0
